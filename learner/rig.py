@@ -1,0 +1,63 @@
+"""The rig: the only way the scan policy talks to hardware (DESIGN.md §2).
+
+`sim.rig.SimRig` satisfies these Protocols structurally; a real UR3 driver could later.
+Poses are 4x4 homogeneous matrices named `T_<to>_<from>`; wrenches are
+`[f_x, f_y, f_z, tau_x, tau_y, tau_z]` in the probe frame P (z into the body), in N and N·m.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class RigObservation(Protocol):
+    """What the rig reports at one 20 Hz application tick."""
+
+    t_s: float  # rig time since start
+    T_base_probe: np.ndarray  # (4, 4) probe face centre P in the base frame
+    T_base_flange: np.ndarray  # (4, 4) flange E in the base frame
+    wrench_raw: np.ndarray  # (6,) F/T reading in P, with sensor noise
+    wrench_filtered: np.ndarray  # (6,) Kalman-filtered wrench in P
+    joint_positions: np.ndarray  # (6,) rad
+    joint_velocities: np.ndarray  # (6,) rad/s
+    ultrasound: np.ndarray  # (256, 256) uint8 B-mode frame (black when not coupled)
+    in_contact: bool
+
+
+class RGBDFrame(Protocol):
+    """One RGB-D camera frame; the camera pose is *not* part of it (estimate it)."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32 metres along the optical axis, NaN where invalid
+    K: np.ndarray  # (3, 3) pinhole intrinsics
+
+
+@runtime_checkable
+class Rig(Protocol):
+    """Observe, command a probe pose, switch admittance, stop."""
+
+    def observe(self) -> RigObservation:
+        """The latest observation without advancing time."""
+        ...
+
+    def tick(self) -> RigObservation:
+        """Advance to the next 20 Hz application tick and return its observation."""
+        ...
+
+    def rgbd(self) -> RGBDFrame:
+        """Capture one RGB-D frame from the fixed camera."""
+        ...
+
+    def command_pose(self, T_base_probe: np.ndarray) -> None:
+        """Set the target probe pose; raises if unreachable or malformed (the arm does not move)."""
+        ...
+
+    def set_admittance(self, enabled: bool, *, force_n: float = 14.0) -> None:
+        """Switch admittance control along probe z (Eqs. 19–20) towards `force_n`."""
+        ...
+
+    def stop(self) -> None:
+        """Hold the current pose and drop any pending target."""
+        ...

@@ -1,0 +1,1 @@
+"""The studio process: CLI, viser UI, FastAPI API, run loop, recorder, jobs."""

@@ -1,0 +1,24 @@
+"""`liverscan evaluate seg|scan`: reproduce the paper's tables on the simulator."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from server.cli_groups import register_group
+
+EVALUATIONS: dict[str, str] = {
+    "seg": "10-fold cross-validation of the segmentation networks (Table 2)",
+    "scan": "autonomous scans: strategies A-D, force, placements (Table 3, Figs. 7-11)",
+}
+
+
+def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
+    register_group(
+        sub,
+        parents,
+        name="evaluate",
+        prefix="evaluate",
+        help_text="evaluate on the simulator; writes tables and figures under <data>/reports/",
+        entries=EVALUATIONS,
+    )
