@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 run: $(STAMP)
+	$(BIN)/liverscan bootstrap --data $(DATA)
 	$(BIN)/liverscan serve --data $(DATA)
 
 chromium:
