@@ -36,7 +36,9 @@ def common_parser() -> argparse.ArgumentParser:
     parent.add_argument(
         "--data",
         type=Path,
-        default=DEFAULT_DATA,
+        # SUPPRESS: a level that does not see --data must not overwrite the value another
+        # level parsed (`liverscan demos --data X list` and `... list --data X` both work).
+        default=argparse.SUPPRESS,
         metavar="DIR",
         help="data root holding sessions/, models/, scans/, reports/ (default: recordings/)",
     )
@@ -51,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
             "train enBIP models and run autonomous liver scans (Ma et al., 2026)."
         ),
     )
+    parser.set_defaults(data=DEFAULT_DATA)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     parents = [common_parser()]
     for name in COMMAND_MODULES:

@@ -3,8 +3,9 @@
 Phantom frame F: origin on the bed top directly beneath the navel, x cranial (towards the
 head), y towards the patient's left, z anterior (up). The patient lies supine.
 
-This first version holds the skin and the three ArUco landmarks; the internal anatomy
-(label fields, standard plane) is added by `sim.anatomy`.
+The internal anatomy (tissue label volumes) lives in `sim.anatomy` in the *unit* frame (scale
+1); a `Phantom` scales it about the origin, places it on the bed and adds respiratory motion of the
+organs. The ground-truth left-lobe longitudinal standard plane is `Phantom.standard_plane_base()`.
 """
 
 from __future__ import annotations
@@ -14,11 +15,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.errors import PlacementError
+from sim.anatomy import (
+    STANDARD_PLANE_TILT_DEG,
+    STANDARD_PLANE_X_M,
+    STANDARD_PLANE_Y_M,
+    Anatomy,
+    SkinShape,
+    Tissue,
+    load_anatomy,
+)
+from sim.errors import PlacementError, SimError
+
+__all__ = [
+    "BED_TOP_Z_BASE_M",
+    "CONTACT_INDENTATION_M",
+    "MARKER_IDS",
+    "MARKER_SIDE_M",
+    "PLACEMENTS",
+    "Phantom",
+    "Placement",
+    "SkinShape",
+    "Tissue",
+    "parse_placement",
+]
 
 BED_TOP_Z_BASE_M = -0.25  # bed top in the robot base frame (the UR3 stands on a pedestal)
 MARKER_IDS: dict[str, int] = {"navel": 0, "left_nipple": 1, "right_nipple": 2}
 MARKER_SIDE_M = 0.04  # printed ArUco side, cv2.aruco.DICT_4X4_50
+# How deep the probe face presses into the skin at the 14 N working force (skin ≈ 1.5 N/mm).
+CONTACT_INDENTATION_M = 0.009
 
 
 @dataclass(frozen=True)
@@ -79,47 +104,169 @@ def parse_placement(text: str | Placement) -> Placement:
     return Placement(x_m, y_m, yaw_deg, key)
 
 
-@dataclass(frozen=True)
-class SkinShape:
-    """Analytic skin: a flattened elliptic cylinder along x whose height grows cranially."""
-
-    x_min_m: float = -0.16  # pubic end
-    x_max_m: float = 0.36  # chest end
-    half_width_m: float = 0.17
-    height_navel_m: float = 0.19  # skin above the bed at the navel
-    height_chest_m: float = 0.215
-    exponent: float = 2.6  # > 2 flattens the anterior abdominal wall
-
-
 class Phantom:
-    """The phantom placed on the bed, scaled about its origin.
+    """The phantom placed on the bed, scaled about its origin, optionally breathing.
+
+    Respiration moves the cavity contents (liver, vessels, gallbladder, bowel, stomach) caudally
+    and slightly anteriorly by `amplitude * (1 - cos(2 pi t / period)) / 2`: at rest (end
+    expiration) at t = 0, deepest inspiration at t = period / 2. Skin, wall, ribs, spine and
+    aorta stay put.
 
     Args:
         placement: `A`, `B`, `x_m,y_m,yaw_deg` or a Placement.
-        scale: patient scale factor (1 = standard adult).
+        scale: patient scale factor (1 = standard adult), applied about the phantom origin.
+        breathing_amplitude_mm: cranio-caudal organ excursion (0 = no breathing).
+        breathing_period_s: respiratory period.
+
+    Raises:
+        PlacementError: for an unknown placement, a scale outside [0.7, 1.3] or bad breathing.
     """
 
-    def __init__(self, placement: str | Placement = "A", *, scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        placement: str | Placement = "A",
+        *,
+        scale: float = 1.0,
+        breathing_amplitude_mm: float = 0.0,
+        breathing_period_s: float = 4.0,
+    ) -> None:
         if not (0.7 <= scale <= 1.3):
             raise PlacementError(f"patient scale {scale} outside [0.7, 1.3]")
+        if not (0.0 <= breathing_amplitude_mm <= 40.0):
+            raise PlacementError(
+                f"breathing amplitude {breathing_amplitude_mm} mm outside [0, 40] mm"
+            )
+        if not (math.isfinite(breathing_period_s) and breathing_period_s >= 1.0):
+            raise PlacementError(f"breathing period {breathing_period_s} s must be >= 1 s")
         self.placement = parse_placement(placement)
         self.scale = float(scale)
+        self.breathing_amplitude_mm = float(breathing_amplitude_mm)
+        self.breathing_period_s = float(breathing_period_s)
         self.shape = SkinShape()
         self.T_base_phantom = self.placement.T_base_phantom()
         self.T_phantom_base = np.linalg.inv(self.T_base_phantom)
+        self._anatomy: Anatomy | None = None
+
+    # ---- internal anatomy ----------------------------------------------------------------
+    @property
+    def anatomy(self) -> Anatomy:
+        """The voxelised anatomy (unit frame), loaded on first use and shared by all phantoms."""
+        if self._anatomy is None:
+            self._anatomy = load_anatomy(None, self.shape)
+        return self._anatomy
+
+    def organ_shift_unit(self, t_s: float) -> np.ndarray:
+        """(3,) displacement of the breathing organs at time t_s, in the unit frame (m)."""
+        a = self.breathing_amplitude_mm * 1e-3 / self.scale
+        if a == 0.0:
+            return np.zeros(3)
+        s = 0.5 * (1.0 - math.cos(2.0 * math.pi * float(t_s) / self.breathing_period_s))
+        return np.array([-a * s, 0.0, 0.2 * a * s])
+
+    def unit_from_base(self, points_base: np.ndarray) -> np.ndarray:
+        """(..., 3) base-frame points in the unit (scale 1) phantom frame."""
+        p = np.asarray(points_base, dtype=float)
+        R, t = self.T_phantom_base[:3, :3], self.T_phantom_base[:3, 3]
+        return (p @ R.T + t) / self.scale
+
+    def sample_unit(
+        self, points_unit: np.ndarray, t_s: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Labels (N,) and tissue coordinates (N, 3) of (N, 3) unit-frame points at time t_s.
+
+        Tissue coordinates are where the tissue at each point sits at rest: the point itself in
+        the fixed wall, the point minus the breathing shift in the moving organs. Texture that is
+        sampled there (speckle) moves with the tissue.
+        """
+        shift = self.organ_shift_unit(t_s)
+        labels, moving = self.anatomy.sample(points_unit, shift)
+        if not shift.any():
+            return labels, points_unit
+        return labels, np.where(moving[:, None], points_unit - shift, points_unit)
+
+    def sample_unit_axes(
+        self, x: np.ndarray, y: np.ndarray, z: np.ndarray, t_s: float = 0.0
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """`sample_unit` for points given as coordinate arrays of one shape (faster)."""
+        shift = self.organ_shift_unit(t_s)
+        labels, moving = self.anatomy.sample_axes(x, y, z, shift)
+        if not shift.any():
+            return labels, (x, y, z)
+        tissue = tuple(np.where(moving, c - d, c) for c, d in zip((x, y, z), shift, strict=True))
+        return labels, (tissue[0], tissue[1], tissue[2])
+
+    def labels_at_base(self, points_base: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Tissue labels (`Tissue` values, uint8) at base-frame points, breathing included.
+
+        Args:
+            points_base: (..., 3) points in the base frame.
+            t_s: time for the respiratory phase.
+
+        Returns:
+            (...,) uint8 labels; AIR outside the body.
+        """
+        p = np.asarray(points_base, dtype=float)
+        if p.shape[-1] != 3:
+            raise SimError(f"points must have shape (..., 3), got {p.shape}")
+        unit = self.unit_from_base(p.reshape(-1, 3))
+        labels, _ = self.anatomy.sample(unit, self.organ_shift_unit(t_s))
+        return labels.reshape(p.shape[:-1])
+
+    # ---- probe poses on the skin ---------------------------------------------------------
+    def probe_on_skin_base(
+        self,
+        x_ph: float,
+        y_ph: float,
+        R_base_probe: np.ndarray,
+        *,
+        indentation_m: float = CONTACT_INDENTATION_M,
+    ) -> np.ndarray:
+        """(4, 4) T_base_probe with the face centre at the skin above phantom (x, y), pressed in.
+
+        The face centre is placed on the undeformed skin and then pushed `indentation_m` along
+        the probe z axis (into the body), which is where the admittance controller holds it at
+        the 14 N working force.
+        """
+        T = np.eye(4)
+        T[:3, :3] = R_base_probe
+        T[:3, 3] = self.skin_point_base(x_ph, y_ph) + indentation_m * R_base_probe[:, 2]
+        return T
+
+    def longitudinal_orientation_base(self, tilt_deg: float = 0.0) -> np.ndarray:
+        """(3, 3) R_base_probe for a sagittal (longitudinal) scan, beam tilted cranially.
+
+        x_P points cranially (+x of the phantom frame, so the head is at the right of the image,
+        whose columns increase with +x_P), z_P straight down into the patient (-z), y_P = z_P x x_P
+        towards the patient's right; then the probe is rocked about y_P by `tilt_deg`, which
+        turns the beam towards the head.
+        """
+        R0 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # columns x, y, z
+        b = math.radians(tilt_deg)
+        Ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
+        return self.T_base_phantom[:3, :3] @ R0 @ Ry
+
+    def standard_plane_base(self, *, indentation_m: float = CONTACT_INDENTATION_M) -> np.ndarray:
+        """(4, 4) T_base_probe of the ground-truth left-lobe longitudinal standard plane.
+
+        The probe lies sagittally just below the xiphoid, 2 cm left of the midline (through the
+        left lobe and the aorta), its beam tilted 10° cranially under the xiphoid, pressed
+        `indentation_m` into the skin. In the image the left lobe is the triangle under the
+        abdominal wall with its sharp inferior edge towards the left (caudal) and the diaphragm
+        and heart at the right (cranial); the aorta runs behind it. Orientation: see
+        `longitudinal_orientation_base` (x_P cranial, z_P into the body).
+        """
+        s = self.scale
+        R = self.longitudinal_orientation_base(STANDARD_PLANE_TILT_DEG)
+        return self.probe_on_skin_base(
+            STANDARD_PLANE_X_M * s, STANDARD_PLANE_Y_M * s, R, indentation_m=indentation_m
+        )
 
     # ---- skin in the phantom frame -------------------------------------------------------
     def skin_height_phantom(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Skin height z (m, phantom frame) above (x, y); 0 (the bed) outside the body."""
-        sh = self.shape
         xs = np.asarray(x, dtype=float) / self.scale
         ys = np.asarray(y, dtype=float) / self.scale
-        u = np.clip((xs - 0.0) / 0.25, 0.0, 1.0)
-        height = sh.height_navel_m + (sh.height_chest_m - sh.height_navel_m) * u * u * (3 - 2 * u)
-        r = np.clip(np.abs(ys) / sh.half_width_m, 0.0, 1.0)
-        profile = (1.0 - r**sh.exponent) ** (1.0 / sh.exponent)
-        inside = (xs >= sh.x_min_m) & (xs <= sh.x_max_m)
-        return np.where(inside, height * profile * self.scale, 0.0)
+        return self.shape.height(xs, ys) * self.scale
 
     def skin_normal_phantom(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(..., 3) outward unit normal of the skin (phantom frame), by central differences."""
@@ -154,8 +301,11 @@ class Phantom:
     def markers_phantom_xy(self) -> dict[str, tuple[float, float]]:
         """Landmark (x, y) in the phantom frame: navel, left and right nipple."""
         s = self.scale
-        return {"navel": (0.0, 0.0), "left_nipple": (0.27 * s, 0.10 * s),
-                "right_nipple": (0.27 * s, -0.10 * s)}
+        return {
+            "navel": (0.0, 0.0),
+            "left_nipple": (0.27 * s, 0.10 * s),
+            "right_nipple": (0.27 * s, -0.10 * s),
+        }
 
     def markers_base(self) -> dict[str, np.ndarray]:
         """(3,) base-frame marker centres on the skin, keyed navel/left_nipple/right_nipple."""

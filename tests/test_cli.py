@@ -58,3 +58,19 @@ def test_import_contracts_hold() -> None:
     out = subprocess.run([str(exe)], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "Contracts: 2 kept, 0 broken" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["bench", "--data", "/tmp/x", "lab"],
+        ["bench", "lab", "--data", "/tmp/x"],
+    ],
+)
+def test_data_is_kept_at_any_level(argv: list[str]) -> None:
+    args = build_parser().parse_args(argv)
+    assert args.data == Path("/tmp/x")
+
+
+def test_data_defaults_to_recordings() -> None:
+    assert build_parser().parse_args(["bench", "lab"]).data == Path("recordings")
