@@ -15,23 +15,69 @@ import numpy as np
 class RigObservation(Protocol):
     """What the rig reports at one 20 Hz application tick."""
 
-    t_s: float  # rig time since start
-    T_base_probe: np.ndarray  # (4, 4) probe face centre P in the base frame
-    T_base_flange: np.ndarray  # (4, 4) flange E in the base frame
-    wrench_raw: np.ndarray  # (6,) F/T reading in P, with sensor noise
-    wrench_filtered: np.ndarray  # (6,) Kalman-filtered wrench in P
-    joint_positions: np.ndarray  # (6,) rad
-    joint_velocities: np.ndarray  # (6,) rad/s
-    ultrasound: np.ndarray  # (256, 256) uint8 B-mode frame (black when not coupled)
-    in_contact: bool
+    @property
+    def t_s(self) -> float:
+        """Rig time since start."""
+        ...
+
+    @property
+    def T_base_probe(self) -> np.ndarray:
+        """(4, 4) probe face centre P in the base frame."""
+        ...
+
+    @property
+    def T_base_flange(self) -> np.ndarray:
+        """(4, 4) flange E in the base frame."""
+        ...
+
+    @property
+    def wrench_raw(self) -> np.ndarray:
+        """(6,) F/T reading in P, with sensor noise."""
+        ...
+
+    @property
+    def wrench_filtered(self) -> np.ndarray:
+        """(6,) Kalman-filtered wrench in P."""
+        ...
+
+    @property
+    def joint_positions(self) -> np.ndarray:
+        """(6,) joint angles, rad."""
+        ...
+
+    @property
+    def joint_velocities(self) -> np.ndarray:
+        """(6,) joint speeds, rad/s."""
+        ...
+
+    @property
+    def ultrasound(self) -> np.ndarray:
+        """(256, 256) uint8 B-mode frame (black when not coupled)."""
+        ...
+
+    @property
+    def in_contact(self) -> bool:
+        """Whether the probe face touches the skin."""
+        ...
 
 
 class RGBDFrame(Protocol):
     """One RGB-D camera frame; the camera pose is *not* part of it (estimate it)."""
 
-    rgb: np.ndarray  # (H, W, 3) uint8
-    depth_m: np.ndarray  # (H, W) float32 metres along the optical axis, NaN where invalid
-    K: np.ndarray  # (3, 3) pinhole intrinsics
+    @property
+    def rgb(self) -> np.ndarray:
+        """(H, W, 3) uint8."""
+        ...
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """(H, W) float32 metres along the optical axis, NaN where invalid."""
+        ...
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) pinhole intrinsics."""
+        ...
 
 
 @runtime_checkable
