@@ -1,0 +1,301 @@
+"""Ensemble Bayesian interaction primitives (Sec. 2.2.2–2.2.4, Eqs. 3–13).
+
+Usage (the fixed public API)::
+
+    model = EnBIP.fit(demos, n_basis=15)          # demos: sequence of (T_i, D) arrays
+    run = model.start(observed=mask, rng=np.random.default_rng(0))
+    est = run.step(y)                             # propagate (4) + update (5–11) + predict (12–13)
+    est.phase, est.phase_velocity, est.prediction
+    model.save(path); EnBIP.load(path)
+
+The latent state of one ensemble member is ``x = [φ, φ̇, w]`` with ``w`` the ``B·D`` basis weights
+(dimension-major: ``w[d·B + b]``); member i starts from demo i. Partial observation (strategies
+A–D) keeps every matrix at full size and gives the unobserved dimensions a huge observation
+variance (Sec. 2.2.3), so their values are ignored (they may be NaN).
+
+Two implementations of one step share the same random draws:
+
+* ``"fast"`` (default) is one compiled call (:mod:`learner.enbip_kernel`) that works in the
+  observation space and never forms the ``(2+BD) × D`` gain K. With ``HA`` the centred predicted
+  observations ``(N, D)`` and ``S' = HAᵀHA + (N-1) R``, the update of Eq. (5) is
+  ``Xᵀ += (Ỹ - HX) S'⁻¹ (HAᵀ Xᵀ)`` (the ``1/(N-1)`` factors of Eqs. 8 and 10 cancel;
+  ``HAᵀ A = HAᵀ X`` because ``HA`` is centred): a D×D Cholesky solve with N right-hand sides and
+  two BLAS products, in preallocated buffers; the Gaussian basis costs one exponential per
+  member instead of B.
+* ``"reference"`` is a plain vectorised transcription of Eqs. (4)–(13) with an explicit K, kept
+  to test the fast step against.
+
+Guards against known traps of public implementations: the observation perturbation of Eq. (6)
+uses the standard deviation ``sqrt(R)``; the phase is reflected at 0 and the basis is evaluated
+at ``min(φ, 1)`` instead of clipping the state (clipping piles members onto the bound and freezes
+the ensemble); no latent covariance is formed per step (:meth:`EnBIPRun.covariance` on request);
+no caches (the random normals are drawn NOISE_BLOCK steps at a time into one fixed buffer);
+results do not depend on the BLAS thread count beyond rounding.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from learner.basis import BasisFit, GaussianBasis, fit_demos
+from learner.enbip_run import NOISE_BLOCK, EnBIPError, EnBIPRun, Estimate, StepMethod
+from learner.errors import LearnerError
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "NOISE_BLOCK",
+    "EnBIP",
+    "EnBIPError",
+    "EnBIPRun",
+    "Estimate",
+    "ModelFileError",
+    "StepMethod",
+]
+
+FloatArray = NDArray[np.float64]
+
+FORMAT_NAME = "liverscan-enbip"
+FORMAT_VERSION = 1
+
+
+class ModelFileError(LearnerError, ValueError):
+    """A file that is not an enBIP model, or one written by an incompatible version."""
+
+
+class EnBIP:
+    """An enBIP model: the basis model and the initial latent ensemble X₀ of Sec. 2.2.2.
+
+    Build it with :meth:`fit` or :meth:`load`; start an inference run with :meth:`start`.
+    """
+
+    def __init__(
+        self,
+        basis: GaussianBasis,
+        fit: BasisFit,
+        *,
+        ridge: float,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        self._basis = basis
+        self._fit = fit
+        self._ridge = float(ridge)
+        self._metadata: dict[str, Any] = dict(metadata or {})
+
+    @classmethod
+    def fit(
+        cls,
+        demos: Sequence[ArrayLike],
+        n_basis: int = 15,
+        *,
+        basis_width: float | None = None,
+        ridge: float = 1e-6,
+        min_noise_var: float = 1e-10,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> EnBIP:
+        """Fit the basis model to N demos (Sec. 2.2.2).
+
+        Args:
+            demos: N >= 2 arrays ``(T_i, D)`` of system states, T_i >= n_basis.
+            n_basis: B, Gaussian basis functions per dimension (paper: 15).
+            basis_width: σ of each Gaussian in phase units (default: the centre spacing).
+            ridge: relative ridge regularisation of the weight fit.
+            min_noise_var: floor on the R_obs variances.
+            metadata: JSON-serialisable extras saved with the model (e.g. q_r, ξ_r, names).
+        """
+        basis = GaussianBasis(n_basis=n_basis, width=basis_width)
+        fit = fit_demos(demos, basis, ridge=ridge, min_noise_var=min_noise_var)
+        if metadata is not None:
+            try:
+                json.dumps(dict(metadata))
+            except TypeError as exc:
+                raise EnBIPError(f"metadata must be JSON-serialisable: {exc}") from exc
+        return cls(basis, fit, ridge=ridge, metadata=metadata)
+
+    # -- properties -------------------------------------------------------------------------
+
+    @property
+    def basis(self) -> GaussianBasis:
+        """The Gaussian basis model."""
+        return self._basis
+
+    @property
+    def n_dims(self) -> int:
+        """D, the dimension of the system state."""
+        return int(self._fit.weights.shape[1])
+
+    @property
+    def n_basis(self) -> int:
+        """B, basis functions per dimension."""
+        return int(self._basis.n_basis)
+
+    @property
+    def n_demos(self) -> int:
+        """N, the number of demos (the full ensemble size)."""
+        return int(self._fit.weights.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        """Latent dimension ``2 + B·D`` (182 for the paper's sizes)."""
+        return 2 + self.n_basis * self.n_dims
+
+    @property
+    def weights(self) -> FloatArray:
+        """``(N, D, B)`` basis weights of the demos (a copy)."""
+        return self._fit.weights.copy()
+
+    @property
+    def phase_velocities(self) -> FloatArray:
+        """``(N,)`` φ̇ = 1/T_i of the demos (a copy)."""
+        return self._fit.phase_velocities.copy()
+
+    @property
+    def R_obs(self) -> FloatArray:
+        """``(D,)`` diagonal of the observation-noise covariance R_obs (a copy)."""
+        return self._fit.R_obs.copy()
+
+    @property
+    def lengths(self) -> NDArray[np.int64]:
+        """``(N,)`` demo lengths in steps (a copy)."""
+        return self._fit.lengths.copy()
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The JSON metadata given to :meth:`fit` (a copy)."""
+        return json.loads(json.dumps(self._metadata))
+
+    def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Mean and standard deviation over the demos' fitted trajectories, each ``(T, D)``.
+
+        Used for the paper's Fig. 7 (demo mean ± 3σ per dimension).
+        """
+        ph = np.clip(np.asarray(phase, dtype=float).reshape(-1), 0.0, 1.0)
+        traj = np.einsum("tb,ndb->ntd", self._basis(ph), self._fit.weights)
+        return traj.mean(axis=0), traj.std(axis=0, ddof=1)
+
+    # -- inference --------------------------------------------------------------------------
+
+    def start(
+        self,
+        observed: ArrayLike | None = None,
+        rng: np.random.Generator | int | None = None,
+        *,
+        phase_mean: float = 0.01,
+        phase_var: float = 1e-4,
+        process_noise: float = 1e-8,
+        noise_scale: float = 1.0,
+        unobserved_noise: float = 1e8,
+        phase_lookahead: float | None = None,
+        ensemble_size: int | None = None,
+        done_phase: float = 0.98,
+        method: StepMethod = "fast",
+    ) -> EnBIPRun:
+        """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
+
+        Args:
+            observed: ``(D,)`` bool mask of the observed dimensions (default: all).
+            rng: random generator or seed for the initial phases and all noise.
+            phase_mean: mean of the initial phase distribution N(μ, σ²) (paper: 0.01).
+            phase_var: its variance (paper: 1e-4).
+            process_noise: q of the constant-velocity process noise
+                ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step.
+            noise_scale: multiplies R_obs (the fit residual variances).
+            unobserved_noise: an unobserved dimension gets the observation variance
+                ``unobserved_noise · (R_d + E[y_d²])``.
+            phase_lookahead: Δφ of Eq. (13); None uses the ensemble-mean φ̇ of each step.
+            ensemble_size: use a random subset of this many demos (default: all N).
+            done_phase: the run is done once φ̄ reaches this (paper: 0.98).
+            method: ``"fast"`` or ``"reference"`` step implementation (same results).
+        """
+        return EnBIPRun(
+            self,
+            observed=observed,
+            rng=rng,
+            phase_mean=phase_mean,
+            phase_var=phase_var,
+            process_noise=process_noise,
+            noise_scale=noise_scale,
+            unobserved_noise=unobserved_noise,
+            phase_lookahead=phase_lookahead,
+            ensemble_size=ensemble_size,
+            done_phase=done_phase,
+            method=method,
+        )
+
+    # -- persistence ------------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> None:
+        """Write the model as an ``.npz`` archive with a JSON header (no pickle)."""
+        header = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "n_basis": self.n_basis,
+            "basis_width": self._basis.width,
+            "ridge": self._ridge,
+            "metadata": self._metadata,
+        }
+        with open(Path(path), "wb") as fh:
+            np.savez(
+                fh,
+                header=np.array(json.dumps(header)),
+                weights=self._fit.weights,
+                phase_velocities=self._fit.phase_velocities,
+                R_obs=self._fit.R_obs,
+                lengths=self._fit.lengths,
+                second_moment=self._fit.second_moment,
+            )
+
+    @classmethod
+    def load(cls, path: str | Path) -> EnBIP:
+        """Read a model written by :meth:`save`; raises :class:`ModelFileError` otherwise."""
+        p = Path(path)
+        try:
+            data = np.load(p, allow_pickle=False)
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise ModelFileError(f"{p}: not an enBIP model file ({exc})") from exc
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ModelFileError(f"{p}: not an enBIP model file (a single .npy array)")
+        with data:
+            arrays = {k: data[k] for k in data.files}
+        try:
+            header = json.loads(str(arrays["header"]))
+        except (KeyError, ValueError) as exc:
+            raise ModelFileError(f"{p}: not an enBIP model file (no JSON header)") from exc
+        if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+            raise ModelFileError(f"{p}: not an enBIP model file (format is not {FORMAT_NAME!r})")
+        if header.get("version") != FORMAT_VERSION:
+            raise ModelFileError(
+                f"{p}: enBIP model format version {header.get('version')!r} is incompatible with "
+                f"this version ({FORMAT_VERSION}); retrain the model from its sessions"
+            )
+        try:
+            basis = GaussianBasis(n_basis=int(header["n_basis"]), width=header["basis_width"])
+            fit = BasisFit(
+                weights=np.asarray(arrays["weights"], dtype=float),
+                phase_velocities=np.asarray(arrays["phase_velocities"], dtype=float),
+                R_obs=np.asarray(arrays["R_obs"], dtype=float),
+                lengths=np.asarray(arrays["lengths"], dtype=np.int64),
+                second_moment=np.asarray(arrays["second_moment"], dtype=float),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{p}: enBIP model file is incomplete ({exc})") from exc
+        N, D, B = fit.weights.shape if fit.weights.ndim == 3 else (0, 0, 0)
+        if (
+            B != basis.n_basis
+            or N < 2
+            or fit.phase_velocities.shape != (N,)
+            or fit.lengths.shape != (N,)
+            or fit.R_obs.shape != (D,)
+            or fit.second_moment.shape != (D,)
+        ):
+            raise ModelFileError(f"{p}: enBIP model file has inconsistent array shapes")
+        return cls(basis, fit, ridge=float(header["ridge"]), metadata=header.get("metadata"))

@@ -1,0 +1,230 @@
+"""The compiled inner loop of one enBIP step (Eqs. 4–13) for :class:`learner.enbip.EnBIPRun`.
+
+One call does propagation, basis evaluation, the observation-space ensemble Kalman update and the
+prediction, so the Python side pays one dispatch per step instead of ~30 numpy calls. It computes
+exactly what ``EnBIPRun``'s ``"reference"`` step computes (the tests compare the two with the same
+random draws); only the summation order differs. The loops are single-threaded; the two matrix
+products go to BLAS, whose thread count (like the SIMD width the loops are compiled for) changes
+the order of sums, so the last bits, and nothing else.
+
+Layout of the packed arrays (all float64, C order):
+
+* ``XT (N, L)``: the ensemble, one member ``x_i = [φ, φ̇, w]`` per row, ``L = 2 + B·D``, the
+  weights basis-major (``w`` of basis b and dimension d in column ``2 + b·D + d``), so that
+  ``h(x_i) = Σ_b Φ_b(φ_i) w_b`` is B contiguous axpys of length D;
+* ``Z (N, 2 + D)``: standard normals: process noise (2) then observation perturbation (D);
+* ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major)]``;
+* ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), ΔXT (N·L), Φ (B),
+  y_pre (D)]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def gaussian_basis_row(
+    phase: float, B: int, kappa: float, out: np.ndarray
+) -> None:  # pragma: no cover
+    """Normalised Gaussian basis ``out[b] ∝ exp(-κ (u - b)²)``, ``u = phase·(B-1)``, Σ out = 1.
+
+    One exponential instead of B: relative to the nearest centre b₀ (value 1, the largest) the
+    neighbours follow by the ratios ``Φ_{b±1}/Φ_b = exp(-κ(1 ± 2(b - u)))``, whose own ratio is
+    the constant ``exp(-2κ)``; the normalisation removes the common factor. All values are ≤ 1,
+    so nothing overflows; values below 1e-250 (relative to the largest) are flushed to 0.
+    """
+    u = phase * (B - 1)
+    b0 = min(max(int(u + 0.5), 0), B - 1)  # nearest centre (u >= 0)
+    delta = u - b0
+    g = math.exp(-2.0 * kappa)
+    r_up = math.exp(-kappa * (1.0 - 2.0 * delta))
+    out[b0] = 1.0
+    v = 1.0
+    r = r_up
+    for b in range(b0 + 1, B):
+        v *= r
+        r *= g
+        if v < _TINY:  # flush: subnormal arithmetic is ~100x slower
+            v = 0.0
+            r = 0.0
+        out[b] = v
+    v = 1.0
+    r = g / r_up if r_up > _TINY else math.exp(-kappa * (1.0 + 2.0 * delta))  # exp(-κ(1 + 2δ))
+    for b in range(b0 - 1, -1, -1):
+        v *= r
+        r *= g
+        if v < _TINY:
+            v = 0.0
+            r = 0.0
+        out[b] = v
+    total = 0.0
+    for b in range(B):
+        total += out[b]
+    total = 1.0 / total
+    for b in range(B):
+        out[b] *= total
+
+
+_TINY = 1e-250
+
+#: Let LLVM reorder sums and fuse multiply-adds (vectorised dot products); no NaN/inf
+#: assumptions, so the NaN checks stay valid.
+_FASTMATH = {"reassoc", "contract"}
+
+
+def work_size(N: int, D: int, B: int) -> int:
+    """Length of the ``work`` buffer of :func:`enkf_step`."""
+    L = 2 + D * B
+    return 3 * N * D + D * D + D * L + N * L + B + D
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def enkf_step(
+    XT: np.ndarray,
+    Z: np.ndarray,
+    y: np.ndarray,
+    maskf: np.ndarray,
+    const: np.ndarray,
+    work: np.ndarray,
+    kappa: float,
+    lookahead: float,
+) -> tuple[float, float, int]:  # pragma: no cover - compiled
+    """One step in place on ``XT``; returns ``(φ̄, mean φ̇, info)``.
+
+    Args:
+        XT, Z, const, work: the packed arrays of the module docstring.
+        y: ``(D,)`` observation; entries with ``maskf == 0`` are replaced by 0.
+        maskf: ``(D,)`` 1.0 for observed dimensions, 0.0 otherwise.
+        kappa: ``Δ²/(2σ²)`` (Δ the centre spacing 1/(B-1), σ the basis width).
+        lookahead: Δφ of Eq. (13), NaN for "the ensemble-mean φ̇".
+
+    Returns:
+        ``(φ̄, φ̇̄, info)``: info 0 on success, 1 if S is not positive definite, 2 if an observed
+        entry of ``y`` is NaN or inf (then ``XT`` is untouched). The prediction y_pre is left
+        in the last D entries of ``work``.
+    """
+    N, L = XT.shape
+    D = y.shape[0]
+    B = (L - 2) // D
+    for d in range(D):
+        if maskf[d] != 0.0 and not math.isfinite(y[d]):
+            return 0.0, 0.0, 2
+    sqrtR = const[0:D]
+    Rp = const[D : 2 * D]
+    q00, q01, q10, q11 = const[2 * D], const[2 * D + 1], const[2 * D + 2], const[2 * D + 3]
+    o = 0
+    HX = work[o : o + N * D].reshape(N, D)
+    o += N * D
+    HAT = work[o : o + D * N].reshape(D, N)
+    o += D * N
+    S = work[o : o + D * D].reshape(D, D)
+    o += D * D
+    VT = work[o : o + D * N].reshape(D, N)
+    o += D * N
+    UT = work[o : o + D * L].reshape(D, L)
+    o += D * L
+    dXT = work[o : o + N * L].reshape(N, L)
+    o += N * L
+    pb = work[o : o + B]
+    o += B
+    ypre = work[o : o + D]
+
+    # Eq. (4): constant velocity plus process noise; phase reflected at 0.
+    for i in range(N):
+        z0 = Z[i, 0]
+        z1 = Z[i, 1]
+        p = XT[i, 0] + XT[i, 1] + z0 * q00 + z1 * q10
+        XT[i, 1] += z0 * q01 + z1 * q11
+        XT[i, 0] = abs(p)
+    # Eq. (7): HX[i] = Σ_b Φ_b(min(φ_i, 1)) w_i,b.
+    for i in range(N):
+        gaussian_basis_row(min(XT[i, 0], 1.0), B, kappa, pb)
+        for d in range(D):
+            HX[i, d] = 0.0
+        for b in range(B):
+            f = pb[b]
+            off = 2 + b * D
+            for d in range(D):
+                HX[i, d] += f * XT[i, off + d]
+    # Eq. (11): HA = HX - mean (stored transposed); Eq. (6): innovation Ỹ - HX, sd sqrt(R).
+    for d in range(D):
+        m = 0.0
+        for i in range(N):
+            m += HX[i, d]
+        m /= N
+        yd = y[d] if maskf[d] != 0.0 else 0.0
+        for i in range(N):
+            HAT[d, i] = HX[i, d] - m
+            VT[d, i] = yd + sqrtR[d] * Z[i, 2 + d] - HX[i, d]
+    # Eq. (10) times N-1: S' = HAᵀ HA + (N-1) R, then its Cholesky factor (lower, in place).
+    for a in range(D):
+        for c in range(a + 1):
+            acc = 0.0
+            for i in range(N):
+                acc += HAT[a, i] * HAT[c, i]
+            S[a, c] = acc
+        S[a, a] += Rp[a]
+    for j in range(D):
+        s = S[j, j]
+        for k in range(j):
+            s -= S[j, k] * S[j, k]
+        if not s > 0.0:
+            return 0.0, 0.0, 1
+        s = math.sqrt(s)
+        S[j, j] = s
+        for r in range(j + 1, D):
+            t = S[r, j]
+            for k in range(j):
+                t -= S[r, k] * S[j, k]
+            S[r, j] = t / s
+    # VT = S'⁻¹ (Ỹ - HX)ᵀ for all members at once (forward then back substitution).
+    for r in range(D):
+        for k in range(r):
+            f = S[r, k]
+            for i in range(N):
+                VT[r, i] -= f * VT[k, i]
+        f = 1.0 / S[r, r]
+        for i in range(N):
+            VT[r, i] *= f
+    for r in range(D - 1, -1, -1):
+        for k in range(r + 1, D):
+            f = S[k, r]
+            for i in range(N):
+                VT[r, i] -= f * VT[k, i]
+        f = 1.0 / S[r, r]
+        for i in range(N):
+            VT[r, i] *= f
+    # Eqs. (5), (8): Xᵀ += V (HAᵀ Xᵀ)  (the 1/(N-1) factors cancel, HAᵀ A = HAᵀ X).
+    # The two products are BLAS calls: they are 95 % of the arithmetic.
+    np.dot(HAT, XT, UT)
+    np.dot(VT.T, UT, dXT)
+    # ... and, in the same pass, Eq. (12): the ensemble mean x̄ (into UT's first row, now free).
+    xbar = UT[0]
+    for k in range(L):
+        xbar[k] = 0.0
+    for i in range(N):
+        XT[i, 0] = abs(XT[i, 0] + dXT[i, 0])
+        xbar[0] += XT[i, 0]
+        for k in range(1, L):
+            v = XT[i, k] + dXT[i, k]
+            XT[i, k] = v
+            xbar[k] += v
+    for k in range(L):
+        xbar[k] /= N
+    ph = xbar[0]
+    phd = xbar[1]
+    ahead = phd if math.isnan(lookahead) else lookahead
+    # Eq. (13): y_pre = Ψ(φ̄ + Δφ)ᵀ w̄.
+    gaussian_basis_row(min(max(ph + ahead, 0.0), 1.0), B, kappa, pb)
+    for d in range(D):
+        ypre[d] = 0.0
+    for b in range(B):
+        f = pb[b]
+        off = 2 + b * D
+        for d in range(D):
+            ypre[d] += f * xbar[off + d]
+    return ph, phd, 0
