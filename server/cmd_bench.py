@@ -19,6 +19,8 @@ BENCHES: dict[str, str] = {
     "enbip": "one enBIP step at the paper's sizes (D=12, B=15, N=50)",
     "seg": "segmentation latency per 256x256 frame (UltraLight VM-UNet and UNet)",
     "sessions": "session writing, listing and salvage speed",
+    "studio": "20 Hz loop misses and ultrasound frames/s with browsers watching the studio",
+    "loop": "one closed-loop scan tick: frame, segmentation, image state, enBIP, IK, admittance",
 }
 
 

@@ -1,0 +1,179 @@
+"""Background jobs (training, evaluation): one thread each, with progress and cancel.
+
+Long work never runs in a UI callback or an API handler: they start a job and return its id.
+A job function receives a `JobContext` to report progress and to check for cancellation.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from server.studio.errors import Conflict, NotFound
+
+
+class JobState(StrEnum):
+    """Life cycle of a job."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class JobCancelled(Exception):
+    """Raised inside a job by `JobContext.check` after cancel was requested."""
+
+
+@dataclass
+class JobContext:
+    """Handed to a job function: report progress, check for cancel."""
+
+    cancel_event: threading.Event = field(default_factory=threading.Event)
+    progress: float = 0.0
+    message: str = ""
+
+    def report(self, progress: float, message: str = "") -> None:
+        """Set progress in [0, 1] with a short message; raises JobCancelled after cancel."""
+        self.progress = min(1.0, max(0.0, float(progress)))
+        if message:
+            self.message = message
+        self.check()
+
+    def check(self) -> None:
+        """Raise JobCancelled when cancel was requested."""
+        if self.cancel_event.is_set():
+            raise JobCancelled("cancelled")
+
+    @property
+    def cancelled(self) -> bool:
+        """Whether cancel was requested."""
+        return self.cancel_event.is_set()
+
+
+@dataclass
+class Job:
+    """A background job and its outcome."""
+
+    id: str
+    kind: str
+    title: str
+    ctx: JobContext
+    state: JobState = JobState.QUEUED
+    started_s: float = 0.0
+    finished_s: float = 0.0
+    result: Any = None
+    error: str = ""
+    thread: threading.Thread | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON view of the job."""
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "title": self.title,
+            "state": str(self.state),
+            "progress": round(self.ctx.progress, 4),
+            "message": self.ctx.message,
+            "started_s": self.started_s,
+            "finished_s": self.finished_s,
+            "error": self.error,
+            "result": self.result
+            if isinstance(self.result, dict | list | str | int | float)
+            else None,
+        }
+
+
+class JobManager:
+    """Runs jobs on threads; at most `max_running` at once (others are refused)."""
+
+    def __init__(self, *, max_running: int = 1) -> None:
+        self._jobs: dict[str, Job] = {}
+        self._lock = threading.Lock()
+        self.max_running = max_running
+        self._on_finish: list[Callable[[Job], None]] = []
+
+    def on_finish(self, fn: Callable[[Job], None]) -> None:
+        """Call `fn(job)` (on the job's thread) whenever a job ends."""
+        self._on_finish.append(fn)
+
+    def start(self, kind: str, title: str, fn: Callable[[JobContext], Any]) -> Job:
+        """Start `fn(ctx)` on a new thread.
+
+        Raises:
+            Conflict: when `max_running` jobs are already running.
+        """
+        with self._lock:
+            running = [j for j in self._jobs.values() if j.state == JobState.RUNNING]
+            if len(running) >= self.max_running:
+                raise Conflict(
+                    f"job {running[0].id} ({running[0].title}) is still running: wait for it "
+                    "or cancel it first"
+                )
+            job = Job(id=uuid.uuid4().hex[:12], kind=kind, title=title, ctx=JobContext())
+            job.state = JobState.RUNNING
+            job.started_s = time.time()
+            self._jobs[job.id] = job
+        job.thread = threading.Thread(
+            target=self._run, args=(job, fn), name=f"job-{job.id}", daemon=True
+        )
+        job.thread.start()
+        return job
+
+    def _run(self, job: Job, fn: Callable[[JobContext], Any]) -> None:
+        try:
+            job.result = fn(job.ctx)
+            job.state = JobState.CANCELLED if job.ctx.cancelled else JobState.DONE
+            if job.state == JobState.DONE:
+                job.ctx.progress = 1.0
+        except JobCancelled:
+            job.state = JobState.CANCELLED
+        except Exception as exc:
+            job.state = JobState.FAILED
+            job.error = f"{type(exc).__name__}: {exc}"
+            job.ctx.message = "failed"
+            traceback.print_exc()
+        job.finished_s = time.time()
+        for cb in list(self._on_finish):
+            try:
+                cb(job)
+            except Exception:
+                traceback.print_exc()
+
+    def get(self, job_id: str) -> Job:
+        """The job with that id.
+
+        Raises:
+            NotFound: no such job.
+        """
+        job = self._jobs.get(job_id)
+        if job is None:
+            raise NotFound(f"no job {job_id!r}: list jobs with GET /api/jobs")
+        return job
+
+    def list(self) -> list[Job]:
+        """All jobs, newest first."""
+        return sorted(self._jobs.values(), key=lambda j: j.started_s, reverse=True)
+
+    def cancel(self, job_id: str) -> Job:
+        """Ask a job to stop at its next progress report."""
+        job = self.get(job_id)
+        if job.state == JobState.RUNNING:
+            job.ctx.cancel_event.set()
+        return job
+
+    def cancel_all(self, *, wait_s: float = 5.0) -> None:
+        """Cancel every running job and wait a little for them to end."""
+        for job in list(self._jobs.values()):
+            job.ctx.cancel_event.set()
+        deadline = time.time() + wait_s
+        for job in list(self._jobs.values()):
+            if job.thread is not None:
+                job.thread.join(timeout=max(0.0, deadline - time.time()))

@@ -1,0 +1,307 @@
+"""Autonomous scans in the studio: one at a time, stepped tick by tick on the sim thread.
+
+The scan itself (S1 then S2, Algorithm 1) is `server.scan_runner`; this module wraps it as a
+`TickController`, keeps the live status and the plot history, and stores each scan's report
+under `<data>/scans/<id>.json` (the same keys as `liverscan scan --json`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import threading
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.studio.errors import BadRequest, Conflict, NotFound, Unavailable
+from server.studio.ids import check_id
+from server.studio.simloop import SimLoop
+
+STRATEGIES = ("A", "B", "C", "D")
+HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
+
+
+@dataclass(frozen=True)
+class ScanOptions:
+    """What the Scan panel and `POST /api/scans` choose (the scan command's options).
+
+    Attributes:
+        model: enBIP model id ('' = the newest).
+        placement: phantom placement `A`, `B` or `x_m,y_m,yaw_deg`.
+        strategy: observation strategy A–D (Sec. 3.3.2).
+        breathing_mm: respiratory motion amplitude of the organs.
+        seed: seed of the rig and the policy.
+    """
+
+    model: str = ""
+    placement: str = "A"
+    strategy: str = "A"
+    breathing_mm: float = 0.0
+    seed: int = 0
+
+    def validated(self) -> ScanOptions:
+        """Self, or raise BadRequest naming the bad option."""
+        if self.model:
+            check_id(self.model, what="model id")
+        if self.strategy.upper() not in STRATEGIES:
+            raise BadRequest(f"strategy must be one of {', '.join(STRATEGIES)}")
+        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
+            raise BadRequest("breathing_mm must lie in [0, 30]")
+        if not (0 <= self.seed < 2**31):
+            raise BadRequest("seed must lie in [0, 2^31)")
+        from sim.phantom import parse_placement
+
+        try:
+            parse_placement(self.placement)
+        except ValueError as exc:
+            raise BadRequest(str(exc)) from None
+        return ScanOptions(
+            self.model,
+            self.placement,
+            self.strategy.upper(),
+            float(self.breathing_mm),
+            int(self.seed),
+        )
+
+
+def status_from_report(obs: Any, report: Any) -> dict[str, Any]:
+    """Live status of one scan tick from the policy's `TickReport`."""
+    stage = getattr(report, "stage", "")
+    return {
+        "t_s": float(obs.t_s),
+        "stage": str(getattr(stage, "value", stage)),
+        "phase": _f(getattr(report, "phase", math.nan)),
+        "phase_velocity": _f(getattr(report, "phase_velocity", math.nan)),
+        "xi_error": _f(getattr(report, "xi_error", math.nan)),
+        "waypoint": int(getattr(report, "waypoint", -1)),
+        "force_n": float(np.asarray(obs.wrench_filtered)[2]),
+        "message": str(getattr(report, "message", "") or ""),
+    }
+
+
+def _f(value: Any) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+class ScanManager:
+    """Starts, stops and remembers scans.
+
+    A scan is `server.scan_runner.run_scan` (the same code as `liverscan scan`) on the loop's
+    own rig: the loop hands itself over for the scan's duration (`SimLoop.run_exclusive`), and
+    `run_scan`'s per-tick callback publishes each tick, paces it to real time and serves the
+    UI's and the API's calls in between.
+
+    Args:
+        loop: the run loop.
+        data_root: the data folder (models/, calibration/, sessions/; reports go to scans/).
+    """
+
+    def __init__(self, loop: SimLoop, data_root: Path) -> None:
+        self.loop = loop
+        self.folder = Path(data_root) / "scans"
+        self.data_root = Path(data_root)
+        self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_TICKS)
+        self.trail: deque[tuple[str, np.ndarray]] = deque(maxlen=4000)  # (stage, (3,) command)
+        self.current: dict[str, Any] | None = None
+        self.last: dict[str, Any] = {}
+        self._stop_requested = False
+        self._lock = threading.Lock()
+        self._on_end: list[Callable[[dict[str, Any]], None]] = []
+
+    @property
+    def running(self) -> bool:
+        """Whether a scan is driving the arm."""
+        return self.current is not None and self.current["state"] == "running"
+
+    def on_end(self, fn: Callable[[dict[str, Any]], None]) -> None:
+        """Call `fn(scan_record)` when a scan ends."""
+        self._on_end.append(fn)
+
+    def start(self, options: ScanOptions) -> dict[str, Any]:
+        """Start a scan with these options.
+
+        Raises:
+            Conflict: a scan is running.  BadRequest: bad options.  Unavailable: no model yet.
+        """
+        opts = options.validated()
+        try:
+            from server import scan_runner
+        except ImportError as exc:
+            raise Unavailable(f"autonomous scans are not available: {exc}") from None
+        from server.errors import ServerError
+
+        with self._lock:
+            if self.running:
+                raise Conflict("a scan is already running: stop it first")
+            try:  # fail now, in plain words, rather than at the end of a background run
+                scan_runner.resolve_enbip(self.data_root, opts.model or "latest")
+            except ServerError as exc:
+                raise Unavailable(str(exc)) from None
+            scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
+            record: dict[str, Any] = {
+                "id": scan_id,
+                "options": asdict(opts),
+                "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
+                "state": "running",
+                "outcome": None,
+                "message": "",
+                "report": None,
+            }
+            self.history.clear()
+            self.trail.clear()
+            self.last = {}
+            self._stop_requested = False
+            self.current = record
+
+            def scan(rig: Any, hook: Callable[[Any, dict[str, Any]], None]) -> Any:
+                wanted = {
+                    "placement": opts.placement,
+                    "seed": opts.seed,
+                    "breathing_amplitude_mm": opts.breathing_mm,
+                }
+                current = self.loop.rig_options
+                if any(
+                    current.get(k, "A" if k == "placement" else 0) != v for k, v in wanted.items()
+                ):
+                    self.loop.rebuild(**wanted)
+                    rig = self.loop.rig
+                rig.set_admittance(False)
+
+                def on_tick(obs: Any, report: Any) -> None:
+                    status = status_from_report(obs, report)
+                    self.last = status
+                    self.history.append(status)
+                    command = getattr(report, "command", None)
+                    if command is not None:
+                        self.trail.append((status["stage"], np.asarray(command)[:3, 3].copy()))
+                    live = dict(status)
+                    mask = getattr(report, "mask", None)
+                    if mask is not None:
+                        live["mask"] = mask
+                    hook(obs, live)
+
+                return scan_runner.run_scan(
+                    self.data_root,
+                    model=opts.model or "latest",
+                    strategy=opts.strategy,
+                    placement=opts.placement,
+                    breathing_mm=opts.breathing_mm,
+                    seed=opts.seed,
+                    rig=rig,
+                    on_tick=on_tick,
+                    should_stop=lambda: self._stop_requested,
+                )
+
+            future = self.loop.run_exclusive("scan", scan)
+            future.add_done_callback(self._scan_done)
+            return dict(record)
+
+    def stop(self) -> dict[str, Any]:
+        """Ask the running scan to stop (it retracts, then ends with outcome `stopped`)."""
+        if not self.running:
+            raise Conflict("no scan is running")
+        self._stop_requested = True
+        return self.status()
+
+    def emergency_stop(self) -> None:
+        """Abort the scan at its next tick without retracting (sim thread)."""
+        if self.running:
+            self.loop.abort_exclusive()
+
+    def _scan_done(self, future: Any) -> None:
+        from server.studio.simloop import ExclusiveAborted
+
+        try:
+            report = future.result()
+            result = report.to_json() if hasattr(report, "to_json") else dict(report)
+        except ExclusiveAborted:
+            result = {
+                "outcome": "emergency_stop",
+                "message": "emergency stop: the arm stopped where it was; the recording "
+                "was discarded",
+            }
+        except Exception as exc:  # a setup failure (no segmenter, calibration): say so
+            result = {"outcome": "error", "message": f"{type(exc).__name__}: {exc}"}
+        self._finish(result)
+
+    def status(self) -> dict[str, Any]:
+        """The current (or last) scan: state, options and the latest tick status."""
+        if self.current is None:
+            return {"state": "idle"}
+        out = {k: v for k, v in self.current.items() if k != "report"}
+        if self.running:
+            out["live"] = _plain(self.last)
+        return out
+
+    def get(self, scan_id: str) -> dict[str, Any]:
+        """A finished (or the running) scan's record with its report."""
+        check_id(scan_id, what="scan id")
+        if self.current is not None and self.current["id"] == scan_id:
+            return _plain(dict(self.current))
+        path = self.folder / f"{scan_id}.json"
+        if not path.is_file():
+            raise NotFound(f"no scan {scan_id!r}: list scans with GET /api/scans")
+        return json.loads(path.read_text())
+
+    def list(self) -> list[dict[str, Any]]:
+        """Every stored scan record (newest first), without the reports."""
+        out = []
+        paths = sorted(
+            self.folder.glob("*.json"), key=lambda p: (p.stat().st_mtime_ns, p.name), reverse=True
+        )
+        for path in paths:
+            try:
+                rec = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            rec.pop("report", None)
+            out.append(rec)
+        return out
+
+    def _finish(self, result: dict[str, Any]) -> None:
+        rec = self.current
+        if rec is None:
+            return
+        rec["outcome"] = str(result.get("outcome", "stopped"))
+        rec["message"] = str(result.get("message", ""))
+        rec["report"] = _plain(result)
+        rec["session"] = str(result.get("session", ""))
+        rec["finished_at"] = datetime.now(UTC).isoformat(timespec="seconds")
+        rec["state"] = "finished"
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            (self.folder / f"{rec['id']}.json").write_text(json.dumps(rec, indent=1))
+        except OSError:
+            pass
+        for fn in list(self._on_end):
+            try:
+                fn(dict(rec))
+            except Exception:
+                pass
+
+
+def _plain(value: Any) -> Any:
+    """JSON-safe copy: arrays to lists, NaN/inf to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return _plain(value.item())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, str | int | bool) or value is None:
+        return value
+    return str(value)

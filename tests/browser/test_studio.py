@@ -1,0 +1,237 @@
+"""The studio in headless chromium: record a demo by dragging the gizmo and find it in the
+Library, watch a scan's stage and plots change, a second browser is read-only, the emergency
+stop stops the arm. Each test saves screenshots of the panels it used."""
+
+from __future__ import annotations
+
+import math
+import time
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+from playwright.sync_api import expect
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+
+def _wait(predicate: Any, timeout_s: float = 20.0, what: str = "condition") -> None:
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _project(client: Any, point: np.ndarray, width: float, height: float) -> tuple[float, float]:
+    """Screen pixel of a base-frame point for the client's perspective camera."""
+    cam = client.camera
+    pos, look, up = (np.asarray(v, float) for v in (cam.position, cam.look_at, cam.up_direction))
+    fwd = (look - pos) / np.linalg.norm(look - pos)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(right, fwd)
+    v = np.asarray(point, float) - pos
+    f = (height / 2) / math.tan(cam.fov / 2)
+    z = float(v @ fwd)
+    return width / 2 + f * float(v @ right) / z, height / 2 - f * float(v @ cam_up) / z
+
+
+def _drag_gizmo_along_x(page: Any, client: Any, T: np.ndarray) -> bool:
+    """Look at the probe from a known pose and drag the gizmo's x arrow by about 10 cm."""
+    from server.studio.panel_record import GIZMO_SCALE
+
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+    client.camera.position = T[:3, 3] + np.array([0.05, -0.45, 0.30])
+    client.camera.look_at = T[:3, 3]  # after position: setting position moves look_at along
+    page.wait_for_timeout(2000)
+    box = page.locator("canvas").first.bounding_box()
+    if box is None:
+        return False
+    x_axis = T[:3, 0]
+    grab = _project(client, T[:3, 3] + 0.75 * GIZMO_SCALE * x_axis, box["width"], box["height"])
+    ahead = _project(client, T[:3, 3] + 1.6 * GIZMO_SCALE * x_axis, box["width"], box["height"])
+    page.mouse.move(box["x"] + grab[0], box["y"] + grab[1])
+    page.mouse.down()
+    for k in range(1, 6):  # few moves: each one is slow in software WebGL
+        a = k / 5
+        page.mouse.move(
+            box["x"] + grab[0] + a * (ahead[0] - grab[0]),
+            box["y"] + grab[1] + a * (ahead[1] - grab[1]),
+        )
+    page.mouse.up()
+    return True
+
+
+def _moved_along_x(studio: Any, T: np.ndarray) -> bool:
+    try:
+        _wait(
+            lambda: (studio.latest().obs.T_base_probe[:3, 3] - T[:3, 3]) @ T[:3, 0] > 0.01,
+            timeout_s=10.0,
+            what="the probe to follow the gizmo",
+        )
+    except AssertionError:
+        return False
+    return True
+
+
+def _shot(page: Any, name: str) -> None:
+    import os
+    from pathlib import Path
+
+    folder = Path(os.environ.get("LIVERSCAN_SCREENSHOTS", "recordings/reports/screenshots"))
+    folder.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(folder / f"{name}.png"))
+
+
+def test_record_a_demo_by_dragging_and_find_it_in_the_library(open_page: Any, running: Any) -> None:
+    studio = running.studio
+    page = open_page()
+    assert studio.access.holder == page.client_id
+    client = running.ui.server.get_clients()[page.client_id]
+    page.get_by_label("Hand guiding").check(force=True)
+    _wait(lambda: studio.mode == "guide", what="guide mode")
+    panels = running.ui.panels[page.client_id]
+    _wait(lambda: panels.record.gizmo is not None, what="the gizmo")
+    down = studio.latest().obs.T_base_probe.copy()
+    down[2, 3] -= 0.12  # press onto the skin first; admittance then holds 14 N
+    studio.set_guide_target(page.client_id, down)
+    _wait(
+        lambda: studio.latest().obs.in_contact and studio.latest().obs.wrench_filtered[2] > 8,
+        timeout_s=30,
+        what="contact",
+    )
+    T = studio.latest().obs.T_base_probe.copy()
+    page.get_by_role("button", name="Record").click(force=True)
+    _wait(lambda: studio.take.state == "recording", what="recording")
+    for _attempt in range(3):  # a drag that misses the arrow in a slow software render retries
+        T = studio.latest().obs.T_base_probe.copy()
+        if _drag_gizmo_along_x(page, client, T) and _moved_along_x(studio, T):
+            break
+    else:
+        raise AssertionError("dragging the gizmo never moved the probe")
+    moved = studio.latest().obs.T_base_probe[:3, 3] - T[:3, 3]
+    assert moved @ T[:3, 0] > 0.01  # it moved the way it was dragged
+    _wait(lambda: studio.take.ticks >= 40, what="two seconds of recording")
+    client.camera.position = (0.85, -0.35, 0.55)
+    client.camera.look_at = (0.0, 0.25, -0.05)
+    page.wait_for_timeout(1500)
+    _shot(page, "record")
+    page.get_by_role("button", name="Stop", exact=True).click(force=True)
+    _wait(lambda: studio.take.state == "stopped", what="the take to stop")
+    page.get_by_role("button", name="Keep").click(force=True)
+    _wait(lambda: studio.take.state == "idle", what="the take to be kept")
+    sessions = studio.list_sessions()
+    assert len(sessions) == 1 and sessions[0]["source"] == "browser"
+    assert sessions[0]["ticks"] >= 40
+    page.get_by_role("tab", name="Library").click(force=True)
+    page.get_by_text(sessions[0]["id"]).first.wait_for(timeout=10_000)
+    page.get_by_role("button", name="Replay").click(force=True)
+    page.get_by_text("Replay t =").first.wait_for(timeout=20_000)  # the timeline plays
+    page.wait_for_timeout(1500)
+    _shot(page, "library")
+
+
+def test_a_second_browser_is_read_only(open_page: Any, running: Any) -> None:
+    first = open_page()
+    second = open_page()
+    studio = running.studio
+    assert studio.access.holder == first.client_id
+    second.get_by_text("you are watching (read-only)").wait_for(timeout=10_000)
+    first.get_by_text("you hold control").wait_for(timeout=10_000)
+    for name in ("Record", "Keep"):
+        expect(second.get_by_role("button", name=name, exact=True)).to_be_disabled()
+    expect(first.get_by_role("button", name="Record", exact=True)).to_be_enabled()
+    expect(second.get_by_label("Hand guiding")).to_be_disabled()
+    with pytest.raises(Exception, match="read-only"):
+        studio.start_recording(second.client_id)
+    _shot(second, "watcher")
+    first.get_by_role("button", name="Release control").click(force=True)
+    second.get_by_text("free — take it to act").wait_for(timeout=10_000)
+    second.get_by_role("button", name="Take control").click(force=True)
+    _wait(lambda: studio.access.holder == second.client_id, what="control to move")
+    expect(second.get_by_role("button", name="Record", exact=True)).to_be_enabled(timeout=10_000)
+    expect(first.get_by_role("button", name="Record", exact=True)).to_be_disabled(timeout=10_000)
+    first.get_by_text("you are watching (read-only)").wait_for(timeout=10_000)
+
+
+def test_emergency_stop_stops_the_arm(open_page: Any, running: Any) -> None:
+    studio = running.studio
+    page = open_page()
+    if studio.access.holder is None:
+        studio.take_control(page.client_id)
+    T = studio.latest().obs.T_base_probe.copy()
+    far = T.copy()
+    far[:3, 3] += [0.0, 0.15, 0.05]
+    studio.set_guide_target(None, far)
+    _wait(lambda: np.abs(studio.latest().obs.joint_velocities).max() > 0.05, what="the arm to move")
+    page.get_by_role("button", name="EMERGENCY STOP").click(force=True)
+    _wait(lambda: studio.estopped, what="the stop")
+    page.get_by_text("STOPPED").first.wait_for(timeout=10_000)
+    time.sleep(0.5)
+    p0 = studio.latest().obs.T_base_probe[:3, 3].copy()
+    time.sleep(1.0)
+    obs = studio.latest().obs
+    assert studio.mode == "idle"
+    assert np.abs(obs.joint_velocities).max() < 1e-2
+    assert np.linalg.norm(obs.T_base_probe[:3, 3] - p0) < 1e-3
+    assert np.linalg.norm(obs.T_base_probe[:3, 3] - far[:3, 3]) > 0.02  # it did not arrive
+    _shot(page, "emergency_stop")
+
+
+def scripted_run_scan(
+    data_root: Any, *, rig: Any, on_tick: Any, should_stop: Any, **options: Any
+) -> dict[str, Any]:
+    """Stands in for `server.scan_runner.run_scan` (which needs trained models): walks S1 then
+    S2 with a rising phase on the studio's rig, so the test checks the studio's live view."""
+    obs = rig.observe()
+    for k in range(200):
+        if should_stop():
+            return {"outcome": "stopped", "message": "scripted"}
+        s1 = k < 60
+        on_tick(
+            obs,
+            SimpleNamespace(
+                stage="s1" if s1 else "s2",
+                waypoint=k // 10 if s1 else -1,
+                phase=math.nan if s1 else (k - 60) / 140,
+                phase_velocity=math.nan if s1 else 1 / 140,
+                xi_error=0.2 * math.exp(-k / 20) if s1 else math.nan,
+                message="",
+                mask=None,
+                command=obs.T_base_probe,
+            ),
+        )
+        obs = rig.tick()
+    return {"outcome": "completed", "message": "scripted", "session": ""}
+
+
+def test_a_scan_shows_its_stage_and_live_plots(
+    open_page: Any, running: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import server.scan_runner as scan_runner
+
+    monkeypatch.setattr(scan_runner, "run_scan", scripted_run_scan)
+    monkeypatch.setattr(scan_runner, "resolve_enbip", lambda *a, **k: "scripted-model")
+    studio = running.studio
+    page = open_page()
+    if studio.access.holder is None:
+        studio.take_control(page.client_id)
+    page.get_by_role("tab", name="Scan").click(force=True)
+    page.get_by_role("button", name="Start scan").click(force=True)
+    page.get_by_text("S1 · initial positioning").wait_for(timeout=15_000)
+    assert studio.mode == "scan"
+    plot = page.locator(".uplot", has_text="Phase and phase velocity")
+    page.wait_for_timeout(1000)
+    before = plot.screenshot()
+    _shot(page, "scan_s1")
+    page.get_by_text("S2 · imitation (enBIP)").wait_for(timeout=20_000)
+    page.wait_for_timeout(1500)
+    after = plot.screenshot()
+    assert before != after  # the phase plot moved on
+    _shot(page, "scan_s2")
+    page.get_by_text("finished — completed").wait_for(timeout=20_000)
+    assert studio.scans.status()["outcome"] == "completed"
+    _shot(page, "scan_done")
