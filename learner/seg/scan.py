@@ -1,0 +1,236 @@
+"""Mamba's selective scan: a sequential torch reference and a fast exact CPU kernel.
+
+The selective state-space recurrence of Mamba (Gu & Dao 2023, Algorithm 2), used inside every
+parallel vision Mamba (PVM) layer of UltraLight VM-UNet (the paper's ref. [16]):
+
+    a_t = exp(Δ_t A)              (d, n)   zero-order-hold discretisation of A
+    h_t = a_t ⊙ h_{t-1} + Δ_t u_t B_t      (d, n)
+    y_t = h_t C_t + D u_t                  (d,)
+    out = y ⊙ silu(z)                      when a gate z is given
+
+`selective_scan_ref` is the plain loop over t in torch (slow: one Python step per token).
+`selective_scan` computes the same recurrence exactly (the same operations in the same order
+per channel, so it agrees with the reference to float32 rounding) in a numba-compiled loop that
+runs over (batch, channel) in parallel; its backward pass is the reverse recurrence, also
+compiled, so training uses it too. The exponentials are computed by torch (vectorised) before
+the loop, which halves the kernel time.
+
+Shapes follow mamba's `selective_scan_ref`: u, delta, z (b, d, L); A (d, n); B, C (b, n, L);
+D, delta_bias (d,).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numba import njit, prange
+
+from learner.errors import LearnerError
+
+__all__ = ["selective_scan", "selective_scan_ref"]
+
+
+def _check(u: torch.Tensor, delta: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> None:
+    if u.dim() != 3 or delta.shape != u.shape:
+        raise LearnerError(
+            f"selective scan: u and delta must both be (batch, d, L); got {tuple(u.shape)} "
+            f"and {tuple(delta.shape)}"
+        )
+    if A.dim() != 2 or A.shape[0] != u.shape[1]:
+        raise LearnerError(f"selective scan: A must be (d={u.shape[1]}, n); got {tuple(A.shape)}")
+    if B.shape != (u.shape[0], A.shape[1], u.shape[2]):
+        raise LearnerError(
+            f"selective scan: B and C must be (batch, n, L) = "
+            f"{(u.shape[0], A.shape[1], u.shape[2])}; got {tuple(B.shape)}"
+        )
+
+
+def _prepare(
+    delta: torch.Tensor, delta_bias: torch.Tensor | None, delta_softplus: bool
+) -> torch.Tensor:
+    if delta_bias is not None:
+        delta = delta + delta_bias[None, :, None]
+    if delta_softplus:
+        delta = F.softplus(delta)
+    return delta
+
+
+def _finish(
+    y: torch.Tensor, u: torch.Tensor, D: torch.Tensor | None, z: torch.Tensor | None
+) -> torch.Tensor:
+    if D is not None:
+        y = y + D[None, :, None] * u
+    if z is not None:
+        y = y * F.silu(z)
+    return y
+
+
+def selective_scan_ref(
+    u: torch.Tensor,
+    delta: torch.Tensor,
+    A: torch.Tensor,
+    B: torch.Tensor,
+    C: torch.Tensor,
+    D: torch.Tensor | None = None,
+    z: torch.Tensor | None = None,
+    *,
+    delta_bias: torch.Tensor | None = None,
+    delta_softplus: bool = False,
+) -> torch.Tensor:
+    """Sequential reference of the selective scan (one torch step per token).
+
+    Args:
+        u: Input (b, d, L).
+        delta: Step sizes Δ before bias/softplus (b, d, L).
+        A: State matrix, negative real (d, n).
+        B: Input projections (b, n, L).
+        C: Output projections (b, n, L).
+        D: Skip weights (d,), optional.
+        z: Gate (b, d, L), optional.
+        delta_bias: Added to delta before softplus (d,), optional.
+        delta_softplus: Apply softplus to delta.
+
+    Returns:
+        y (b, d, L).
+    """
+    _check(u, delta, A, B)
+    delta = _prepare(delta, delta_bias, delta_softplus)
+    dA = torch.exp(delta.unsqueeze(-1) * A.unsqueeze(1))  # (b, d, L, n)
+    dBu = (delta * u).unsqueeze(-1) * B.transpose(1, 2).unsqueeze(1)  # (b, d, L, n)
+    h = u.new_zeros(u.shape[0], u.shape[1], A.shape[1])
+    ys = []
+    for t in range(u.shape[2]):
+        h = dA[:, :, t] * h + dBu[:, :, t]
+        ys.append((h * C[:, None, :, t]).sum(-1))
+    return _finish(torch.stack(ys, dim=2), u, D, z)
+
+
+@njit(parallel=True, cache=True)
+def _scan_fwd(dA: np.ndarray, du: np.ndarray, B: np.ndarray, C: np.ndarray, y: np.ndarray) -> None:
+    # dA (b, d, L, n), du (b, d, L), B and C (b, L, n), y (b, d, L) written.
+    b, d, L, n = dA.shape
+    for bd in prange(b * d):
+        i = bd // d
+        j = bd % d
+        h = np.zeros(n, np.float32)
+        for t in range(L):
+            x = du[i, j, t]
+            acc = np.float32(0.0)
+            for k in range(n):
+                h[k] = dA[i, j, t, k] * h[k] + x * B[i, t, k]
+                acc += h[k] * C[i, t, k]
+            y[i, j, t] = acc
+
+
+@njit(parallel=True, cache=True)
+def _scan_bwd(
+    dA: np.ndarray,
+    du: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    gy: np.ndarray,
+    g_dA: np.ndarray,
+    g_du: np.ndarray,
+    g_B: np.ndarray,
+    g_C: np.ndarray,
+) -> None:
+    # Reverse recurrence: g_t = gy_t C_t + a_{t+1} g_{t+1} is dL/dh_t. g_B and g_C are per
+    # channel (b, d, L, n) and summed over d by the caller, so threads never share a cell.
+    b, d, L, n = dA.shape
+    for bd in prange(b * d):
+        i = bd // d
+        j = bd % d
+        hs = np.zeros((L + 1, n), np.float32)  # hs[t + 1] = h_t, hs[0] = h_{-1} = 0
+        for t in range(L):
+            x = du[i, j, t]
+            for k in range(n):
+                hs[t + 1, k] = dA[i, j, t, k] * hs[t, k] + x * B[i, t, k]
+        g = np.zeros(n, np.float32)
+        for t in range(L - 1, -1, -1):
+            gyt = gy[i, j, t]
+            x = du[i, j, t]
+            s = np.float32(0.0)
+            for k in range(n):
+                g[k] += gyt * C[i, t, k]
+                g_C[i, j, t, k] = gyt * hs[t + 1, k]
+                g_dA[i, j, t, k] = g[k] * hs[t, k]
+                g_B[i, j, t, k] = g[k] * x
+                s += g[k] * B[i, t, k]
+                g[k] *= dA[i, j, t, k]
+            g_du[i, j, t] = s
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float32).contiguous().numpy()
+
+
+class _ScanFn(torch.autograd.Function):
+    """y_t = Σ_n C_tn h_tn with h_t = a_t h_{t-1} + du_t B_t, forward and backward compiled."""
+
+    @staticmethod
+    def forward(ctx, dA, du, Bt, Ct):  # type: ignore[no-untyped-def, override]
+        ctx.save_for_backward(dA, du, Bt, Ct)
+        y = np.empty(du.shape, np.float32)
+        _scan_fwd(_np(dA), _np(du), _np(Bt), _np(Ct), y)
+        return torch.from_numpy(y)
+
+    @staticmethod
+    def backward(ctx, gy):  # type: ignore[no-untyped-def, override]
+        dA, du, Bt, Ct = ctx.saved_tensors
+        shape = tuple(dA.shape)
+        g_dA = np.empty(shape, np.float32)
+        g_du = np.empty(tuple(du.shape), np.float32)
+        g_B = np.empty(shape, np.float32)
+        g_C = np.empty(shape, np.float32)
+        _scan_bwd(_np(dA), _np(du), _np(Bt), _np(Ct), _np(gy), g_dA, g_du, g_B, g_C)
+        return (
+            torch.from_numpy(g_dA),
+            torch.from_numpy(g_du),
+            torch.from_numpy(g_B.sum(axis=1)),
+            torch.from_numpy(g_C.sum(axis=1)),
+        )
+
+
+def selective_scan(
+    u: torch.Tensor,
+    delta: torch.Tensor,
+    A: torch.Tensor,
+    B: torch.Tensor,
+    C: torch.Tensor,
+    D: torch.Tensor | None = None,
+    z: torch.Tensor | None = None,
+    *,
+    delta_bias: torch.Tensor | None = None,
+    delta_softplus: bool = False,
+) -> torch.Tensor:
+    """Fast exact selective scan on the CPU (float32), differentiable.
+
+    Same arguments and result as `selective_scan_ref`; the recurrence runs in a compiled loop
+    parallel over (batch, channel), with its backward pass the compiled reverse recurrence.
+    """
+    _check(u, delta, A, B)
+    if u.device.type != "cpu":
+        return selective_scan_ref(
+            u, delta, A, B, C, D, z, delta_bias=delta_bias, delta_softplus=delta_softplus
+        )
+    threads = torch.get_num_threads()
+    most: int = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]
+    numba.set_num_threads(max(1, min(threads, most)))
+    # Contiguous (b, d, L) Δ makes Δ ⊗ A contiguous (b, d, L, n): no strided exp, no copy.
+    delta = _prepare(delta, delta_bias, delta_softplus).contiguous()
+    dA = torch.exp(delta.unsqueeze(-1) * A.unsqueeze(1))  # (b, d, L, n)
+    du = (delta * u).contiguous()
+    Bt = B.transpose(1, 2)  # (b, L, n)
+    Ct = C.transpose(1, 2)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (dA, du, Bt, Ct)):
+        y = _ScanFn.apply(dA, du, Bt, Ct)
+    else:
+        out = np.empty(tuple(du.shape), np.float32)
+        _scan_fwd(_np(dA), _np(du), _np(Bt), _np(Ct), out)
+        y = torch.from_numpy(out)
+    if torch.get_num_threads() != threads:
+        # numba's OpenMP layer resets the shared OpenMP thread count when it starts up
+        torch.set_num_threads(threads)
+    return _finish(y.to(u.dtype), u, D, z)

@@ -1,0 +1,85 @@
+"""A short training run learns, is seeded, resumes exactly; k-fold splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner.errors import LearnerError
+from learner.seg.data import synthetic_frames
+from learner.seg.infer import build_model
+from learner.seg.train import TrainConfig, evaluate, fit, split_indices
+
+CONFIG = TrainConfig(arch="uvmunet", epochs=6, batch_size=4, lr=3e-3, patience=6, seed=0)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    data = synthetic_frames(52, rng=np.random.default_rng(0), size=64, empty_fraction=0.1)
+    return (
+        data.subset(np.arange(36)),
+        data.subset(np.arange(36, 44)),
+        data.subset(np.arange(44, 52)),
+    )
+
+
+@pytest.mark.slow
+def test_short_training_beats_chance_on_held_out_frames(frames):
+    train, val, test = frames
+    untrained = evaluate(build_model("uvmunet", seed=0), test)
+    result = fit(train, val, config=CONFIG)
+    trained = evaluate(result.model, test)
+    # chance: the liver covers ~10 % of the pixels, so a coin-flip mask scores Dice ≈ 0.17
+    assert trained.dice > 0.6 > untrained.dice + 0.2
+    assert len(result.history) == CONFIG.epochs
+    assert result.val_metrics.dice == pytest.approx(max(h.val_dice for h in result.history))
+
+
+@pytest.mark.slow
+def test_same_seed_same_metrics_and_resume_is_exact(frames, tmp_path):
+    train, val, _ = frames
+    train, val = train.subset(np.arange(12)), val.subset(np.arange(4))
+    config = TrainConfig(arch="unet", options={"base": 4}, epochs=2, batch_size=6, seed=4)
+    a = fit(train, val, config=config)
+    b = fit(train, val, config=config)
+    assert [h.train_loss for h in a.history] == [h.train_loss for h in b.history]
+    assert a.val_metrics == b.val_metrics
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first(log):
+        if log.epoch == 0:
+            raise Stop
+
+    state = tmp_path / "state.pt"
+    with pytest.raises(Stop):
+        fit(train, val, config=config, state_path=state, progress=stop_after_first)
+    resumed = fit(train, val, config=config, state_path=state)
+    assert [h.train_loss for h in resumed.history] == [h.train_loss for h in a.history]
+    sa, sr = a.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(sa[k], sr[k]) for k in sa)
+    other = TrainConfig(arch="unet", options={"base": 4}, epochs=3, batch_size=6, seed=4)
+    with pytest.raises(LearnerError, match="another training config"):
+        fit(train, val, config=other, state_path=state)
+
+
+def test_bad_training_inputs(frames):
+    train, val, _ = frames
+    with pytest.raises(LearnerError, match="at least one"):
+        fit(train.subset(np.arange(0)), val, config=CONFIG)
+    odd = synthetic_frames(2, rng=np.random.default_rng(0), size=48)
+    with pytest.raises(LearnerError, match="multiple of 32"):
+        fit(odd, odd, config=CONFIG)
+    with pytest.raises(LearnerError, match="epochs and batch_size"):
+        fit(train, val, config=TrainConfig(epochs=0))
+
+
+def test_split_indices_partition():
+    folds = split_indices(23, folds=10, seed=1)
+    assert len(folds) == 10
+    assert sorted(np.concatenate(folds).tolist()) == list(range(23))
+    assert split_indices(23, folds=10, seed=1)[3].tolist() == folds[3].tolist()
+    with pytest.raises(LearnerError, match="folds must be"):
+        split_indices(5, folds=6, seed=0)

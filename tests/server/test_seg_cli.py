@@ -1,0 +1,138 @@
+"""`liverscan seg-dataset`, `train seg`, `evaluate seg`, `bench seg` end to end on tiny data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from learner.seg.data import load_dataset
+from learner.seg.infer import Segmenter, latest_model
+from server.cli import main
+
+METRICS = ("miou", "dice", "acc", "spe", "sen")
+
+
+def _json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec")
+    assert (
+        main(["seg-dataset", "--data", str(root), "--frames", "24", "--seed", "1", "--quiet"]) == 0
+    )
+    return root
+
+
+def test_seg_dataset_writes_simulated_frames(data_root):
+    data = load_dataset(data_root / "datasets" / "seg" / "default")
+    assert len(data) == 24 and data.images.shape[1:] == (256, 256)
+    assert data.images.dtype == np.uint8 and data.masks.dtype == bool
+    assert data.meta["source"] == "sim.ultrasound"
+    assert set(data.extra) >= {"kind", "placement", "coupled", "has_liver", "group"}
+    assert data.extra["has_liver"].any()
+    # ground truth agrees with the flag the simulator set
+    assert np.array_equal(data.masks.any(axis=(1, 2)), data.extra["has_liver"])
+
+
+def test_seg_dataset_refuses_to_overwrite(data_root, capsys):
+    assert main(["seg-dataset", "--data", str(data_root), "--frames", "2", "--quiet"]) == 2
+    assert "already holds a dataset" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_train_then_segment_with_the_model(data_root, capsys):
+    assert (
+        main(
+            [
+                "train",
+                "seg",
+                "--data",
+                str(data_root),
+                "--arch",
+                "unet",
+                "--unet-base",
+                "4",
+                "--epochs",
+                "1",
+                "--json",
+                "--name",
+                "seg-unet-test",
+            ]
+        )
+        == 0
+    )
+    out = _json(capsys)
+    assert out["arch"] == "unet" and 0.0 <= out["val_dice"] <= 1.0
+    folder = latest_model(data_root / "models", arch="unet")
+    assert folder.name == "seg-unet-test"
+    meta = json.loads((folder / "model.json").read_text())
+    assert meta["dataset"]["frames"] == 24 and meta["train"]["epochs"] == 1
+    frame = load_dataset(data_root / "datasets" / "seg" / "default").images[0]
+    assert Segmenter.load(folder, threads=2).predict(frame).shape == (256, 256)
+
+
+@pytest.mark.slow
+def test_bench_seg_json_keys(data_root, capsys):
+    assert (
+        main(
+            ["bench", "seg", "--data", str(data_root), "--runs", "3", "--unet-base", "4", "--json"]
+        )
+        == 0
+    )
+    out = _json(capsys)
+    assert set(out) == {"uvmunet", "unet"}
+    for arch in out:
+        assert {"latency_ms_median", "latency_ms_p95", "params"} <= set(out[arch])
+        assert out[arch]["latency_ms_p95"] >= out[arch]["latency_ms_median"] > 0
+    assert 45_000 <= out["uvmunet"]["params"] <= 55_000
+
+
+@pytest.mark.slow
+def test_evaluate_seg_writes_table_and_figure(data_root, capsys):
+    assert (
+        main(
+            [
+                "evaluate",
+                "seg",
+                "--data",
+                str(data_root),
+                "--folds",
+                "2",
+                "--frames",
+                "12",
+                "--epochs",
+                "1",
+                "--unet-base",
+                "4",
+                "--latency-runs",
+                "3",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    out = _json(capsys)
+    for arch in ("uvmunet", "unet"):
+        for m in METRICS:
+            assert set(out[arch][m]) == {"mean", "std"}
+            assert 0.0 <= out[arch][m]["mean"] <= 1.0
+        assert out[arch]["latency_ms_median"] > 0
+    report = data_root / "reports"
+    folder = next(report.glob("seg-table2-*"))
+    assert {"table2.md", "table2.json", "fig5.png"} <= {p.name for p in folder.iterdir()}
+    assert "| uvmunet |" in (folder / "table2.md").read_text()
+
+
+def test_user_errors_exit_2_with_a_message(tmp_path, capsys):
+    assert main(["train", "seg", "--data", str(tmp_path)]) == 2
+    assert "liverscan seg-dataset" in capsys.readouterr().err
+    assert main(["seg-dataset", "--data", str(tmp_path), "--frames", "0"]) == 2
+    assert "--frames" in capsys.readouterr().err
+    assert main(["evaluate", "seg", "--data", str(tmp_path), "--archs", "vit"]) == 2
+    assert "unknown network" in capsys.readouterr().err
+    assert main(["bench", "seg", "--data", str(tmp_path), "--runs", "0"]) == 2
+    assert "--runs" in capsys.readouterr().err
