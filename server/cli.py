@@ -21,6 +21,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "server.cmd_evaluate",
     "server.cmd_seg_dataset",
     "server.cmd_demos",
+    "server.cmd_scan",
+    "server.cmd_bootstrap",
 )
 
 DEFAULT_DATA = Path("recordings")

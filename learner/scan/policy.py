@@ -1,0 +1,611 @@
+"""The autonomous scan of Algorithm 1 as a tick-by-tick state machine with built-in safety.
+
+:class:`ScanPolicy` reacts to one rig observation per 20 Hz tick and issues at most one pose
+command; the caller owns the loop (:func:`run_policy` is the headless one), so the studio can
+step it, show every :class:`TickReport` and stop it at any time.
+
+Stages: CLEAR (optional: park the arm out of the camera's view) → DETECT (markers → W → S1
+path) → MOVE_ABOVE → APPROACH (until contact) → SETTLE (admittance on) → S1 (walk the path,
+Eq. 1 at each waypoint) → S2 (enBIP until φ ≥ 0.98) → RETRACT → DONE.
+
+Safety is part of the policy, checked every tick:
+
+* contact-force ceiling (default 25 N) → protective stop;
+* every command is limited to a maximum translation and rotation per tick;
+* targets in contact stages must lie in a workspace box around the phantom (in W);
+* contact lost in S2: the target is held (the admittance controller presses back in) and the
+  scan stops if contact is not re-established within ``lost_contact_ticks``;
+* a target the rig refuses (IK failure, malformed) → stop.
+
+Every stop, and any unexpected error, ends in RETRACT (admittance off, probe lifted straight up)
+and a reported :class:`~learner.scan.outcome.Outcome`, never an exception that leaves the arm
+pressing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from learner.frames import invert_pose
+from learner.image_state import NOT_VISIBLE, image_state
+from learner.manifold import quat_from_matrix
+from learner.rig import Rig, RigObservation
+from learner.scan.outcome import Outcome, ScanResult, Stage, TickReport
+from learner.scan.s1 import (
+    Landmarks,
+    MarkerNotFound,
+    PathOffPhantom,
+    SearchPath,
+    find_landmarks,
+    plan_search_path,
+    switch_condition,
+)
+from learner.scan.s2 import Imitation, ScanModel, Strategy
+
+FloatArray = NDArray[np.float64]
+Segmenter = Callable[[np.ndarray], np.ndarray]  # (256, 256) uint8 frame -> bool mask
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """Parameters of the scan (paper values where the paper gives one).
+
+    Attributes:
+        strategy: enBIP observation strategy A–D (Sec. 3.3.2).
+        e_c: switching threshold of Eq. (1) (paper: 0.025).
+        omega: diagonal of Ω (paper: identity).
+        force_n: desired contact force F_d of the admittance controller (paper: 14 N).
+        force_ceiling_n: protective stop above this contact force.
+        max_step_m: largest translation commanded per tick (80 mm/s at 20 Hz).
+        max_rot_step_deg: largest rotation commanded per tick.
+        s1_spacing_m: waypoint spacing on the skin (one waypoint per tick: 20 mm/s).
+        approach_height_m: start of the approach above the first waypoint.
+        approach_step_m: descent per tick while approaching (30 mm/s).
+        approach_max_depth_m: give up (no contact) this far below the planned skin point.
+        settle_ticks: ticks with the force near F_d before S1 starts.
+        settle_max_ticks: budget for settling.
+        retract_height_m: lift this far above the pose where the retract began.
+        retract_step_m: lift per tick.
+        retract_max_ticks: budget for the retract.
+        lost_contact_ticks: S2 stops when contact is lost for this many ticks in a row.
+        move_max_ticks: budget for the free motion above the first waypoint.
+        s2_max_ticks: budget for S2 (0: four times the mean demo length).
+        workspace_lo_W: lower corner of the workspace box in W (m).
+        workspace_hi_W: upper corner of the workspace box in W (m).
+        marker_attempts: frames tried before "markers not found".
+        clear_view_position_m: where (base frame) to park the probe, keeping its orientation,
+            so that the arm does not hide the skin from the camera before DETECT; None skips.
+        observation_noise_scale: multiplies R_obs (`EnBIP.start(noise_scale=...)`). R_obs comes
+            from the fit residuals of smooth demos and is far below the live sensor and
+            segmentation noise; with it the update chases every deviation of the robot's own
+            pose and the loop runs away. Scaled, the update corrects the phase gently.
+        lookahead_steps: Δφ of Eq. (13) in mean demo steps (the scan speed).
+        min_progress_steps: the commanded phase advances by at least this per tick.
+        end_hold_ticks: S2 ends with END_REACHED when the commanded phase is 1 and the probe
+            has held the final target for this many ticks while φ̄ < 0.98.
+        enbip_options: extra keyword options for `EnBIP.start`.
+    """
+
+    strategy: Strategy = Strategy.A
+    e_c: float = 0.025
+    omega: tuple[float, ...] | None = None
+    force_n: float = 14.0
+    force_ceiling_n: float = 25.0
+    max_step_m: float = 0.004
+    max_rot_step_deg: float = 2.0
+    s1_spacing_m: float = 0.001
+    approach_height_m: float = 0.03
+    approach_step_m: float = 0.0015
+    approach_max_depth_m: float = 0.03
+    settle_ticks: int = 10
+    settle_max_ticks: int = 100
+    retract_height_m: float = 0.05
+    retract_step_m: float = 0.004
+    retract_max_ticks: int = 60
+    lost_contact_ticks: int = 20
+    move_max_ticks: int = 300
+    s2_max_ticks: int = 0
+    workspace_lo_W: tuple[float, float, float] = (-0.20, -0.12, -0.08)
+    workspace_hi_W: tuple[float, float, float] = (0.20, 0.42, 0.25)
+    marker_attempts: int = 3
+    clear_view_position_m: tuple[float, float, float] | None = None
+    observation_noise_scale: float = 300.0
+    lookahead_steps: float = 1.0
+    min_progress_steps: float = 0.5
+    end_hold_ticks: int = 20
+    enbip_options: dict[str, Any] = field(default_factory=dict)
+
+
+def contact_force(obs: RigObservation) -> float:
+    """Filtered compressive force along the probe z axis (N, + pressing into the body)."""
+    return float(obs.wrench_filtered[2])
+
+
+def limit_step(
+    T_from: np.ndarray,
+    T_to: np.ndarray,
+    *,
+    max_step_m: float,
+    max_rot_rad: float,
+    free_axis: np.ndarray | None = None,
+) -> FloatArray:
+    """A pose at most `max_step_m` and `max_rot_rad` from `T_from` towards `T_to`.
+
+    Args:
+        T_from: (4, 4) current pose.
+        T_to: (4, 4) wanted pose.
+        max_step_m: translation bound.
+        max_rot_rad: rotation bound (geodesic, by slerp).
+        free_axis: (3,) unit axis whose translation component is left unlimited (base z
+            while the admittance controller owns it).
+    """
+    out = np.eye(4)
+    d = np.asarray(T_to[:3, 3] - T_from[:3, 3], dtype=float)
+    along = np.zeros(3)
+    if free_axis is not None:
+        along = (d @ free_axis) * free_axis
+        d = d - along
+    n = float(np.linalg.norm(d))
+    if n > max_step_m:
+        d *= max_step_m / n
+    out[:3, 3] = T_from[:3, 3] + d + along
+    rv = Rotation.from_matrix(T_from[:3, :3].T @ T_to[:3, :3]).as_rotvec()
+    angle = float(np.linalg.norm(rv))
+    if angle > max_rot_rad:  # slerp part of the way, about the relative axis
+        rv *= max_rot_rad / angle
+    out[:3, :3] = T_from[:3, :3] @ Rotation.from_rotvec(rv).as_matrix()
+    return out
+
+
+class _Stop(Exception):
+    """Internal: end the current stage with an outcome (never leaves the policy)."""
+
+    def __init__(self, outcome: Outcome, message: str) -> None:
+        super().__init__(message)
+        self.outcome = outcome
+        self.message = message
+
+
+class ScanPolicy:
+    """Algorithm 1 as a state machine; call :meth:`step` once per tick.
+
+    Args:
+        rig: the hardware (only its Protocol methods are used).
+        model: the trained scan model (enBIP + q_r + ξ_r).
+        segment: liver segmentation, frame → bool mask.
+        T_base_camera: (4, 4) camera pose from hand-eye calibration.
+        config: scan parameters.
+        rng: random generator for the enBIP ensemble.
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        model: ScanModel,
+        segment: Segmenter,
+        T_base_camera: np.ndarray,
+        *,
+        config: ScanConfig | None = None,
+        rng: np.random.Generator,
+    ) -> None:
+        self.rig = rig
+        self.model = model
+        self.segment = segment
+        self.T_base_camera = np.asarray(T_base_camera, dtype=float)
+        self.config = config or ScanConfig()
+        self.rng = rng
+        self.stage = Stage.DETECT if self.config.clear_view_position_m is None else Stage.CLEAR
+        self.tick = 0
+        self._stage_tick = 0
+        self.landmarks: Landmarks | None = None
+        self.path: SearchPath | None = None
+        self.imitation: Imitation | None = None
+        self.waypoint = -1
+        self.stage_switch_tick = -1
+        self.switch_waypoint = -1
+        self._outcome: Outcome | None = None
+        self._message = ""
+        self._stop_request: str | None = None
+        self._marker_failures = 0
+        self._settled = 0
+        self._lost = 0
+        self._hold: FloatArray | None = None
+        self._park = np.eye(4)
+        self._end_hold = 0
+        self._tick_stage = self.stage
+        self._retract_start_z = 0.0
+        self._final_pose: FloatArray | None = None
+        self._retracted = False
+        self._last_phase = float("nan")
+        self._admittance_on = False
+        self._ever_contact = False
+        self._T_body_probe: FloatArray | None = None
+        self.result: ScanResult | None = None
+        self._s2_budget = self.config.s2_max_ticks or int(4 * model.mean_length)
+
+    # -- public ----------------------------------------------------------------------------
+
+    @property
+    def admittance_on(self) -> bool:
+        """Whether the policy has switched the rig's admittance control on."""
+        return self._admittance_on
+
+    @property
+    def done(self) -> bool:
+        """The scan has ended (outcome decided and probe retracted)."""
+        return self.stage is Stage.DONE
+
+    def request_stop(self, reason: str = "stopped by the operator") -> None:
+        """Stop at the next tick: the probe is retracted, the outcome is STOPPED."""
+        self._stop_request = reason
+
+    def step(self, obs: RigObservation) -> TickReport:
+        """React to one observation: at most one pose command, one report."""
+        if self.stage is Stage.DONE:
+            return TickReport(tick=self.tick, stage=Stage.DONE, message=self._message)
+        try:
+            report = self._step(obs)
+        except _Stop as stop:
+            report = self._begin_stop(obs, stop.outcome, stop.message)
+        except Exception as exc:  # anything unexpected still ends with the probe retracted
+            if self.stage is Stage.RETRACT:
+                with contextlib.suppress(Exception):
+                    self.rig.stop()
+                report = self._finish(obs, contact_force(obs), retracted=not obs.in_contact)
+            else:
+                report = self._begin_stop(
+                    obs, Outcome.ERROR, f"internal error: {type(exc).__name__}: {exc}"
+                )
+        self.tick += 1
+        self._stage_tick += 1
+        return report
+
+    # -- the state machine -----------------------------------------------------------------
+
+    def _step(self, obs: RigObservation) -> TickReport:
+        cfg = self.config
+        force = contact_force(obs)
+        self._tick_stage = self.stage
+        self._ever_contact |= bool(obs.in_contact)
+        if self.stage is Stage.RETRACT:
+            return self._retract(obs, force)
+        if self._stop_request is not None:
+            raise _Stop(Outcome.STOPPED, self._stop_request)
+        if force > cfg.force_ceiling_n:
+            raise _Stop(
+                Outcome.FORCE_LIMIT,
+                f"contact force {force:.1f} N above the {cfg.force_ceiling_n:.0f} N ceiling",
+            )
+        handler = {
+            Stage.CLEAR: self._clear,
+            Stage.DETECT: self._detect,
+            Stage.MOVE_ABOVE: self._move_above,
+            Stage.APPROACH: self._approach,
+            Stage.SETTLE: self._settle,
+            Stage.S1: self._s1,
+            Stage.S2: self._s2,
+        }[self.stage]
+        return handler(obs, force)
+
+    def _report(self, obs: RigObservation, force: float, **kw: Any) -> TickReport:
+        """This tick's report, labelled with the stage the tick ran in."""
+        return TickReport(tick=self.tick, stage=self._tick_stage, force_n=force, **kw)
+
+    def _enter(self, stage: Stage) -> None:
+        self.stage = stage
+        self._stage_tick = -1  # incremented to 0 at the end of this tick
+
+    def _clear(self, obs: RigObservation, force: float) -> TickReport:
+        assert self.config.clear_view_position_m is not None
+        target = np.asarray(obs.T_base_probe, dtype=float).copy()
+        if self._stage_tick == 0:
+            self._park = target
+            self._park[:3, 3] = self.config.clear_view_position_m
+        cmd = self._command(obs, self._park, check_box=False)
+        err = float(np.linalg.norm(obs.T_base_probe[:3, 3] - self._park[:3, 3]))
+        if err < 0.003:
+            self._enter(Stage.DETECT)
+        elif self._stage_tick >= self.config.move_max_ticks:
+            raise _Stop(Outcome.TIMEOUT, f"did not reach the parking pose ({1e3 * err:.0f} mm)")
+        return self._report(obs, force, command=cmd)
+
+    def _detect(self, obs: RigObservation, force: float) -> TickReport:
+        frame = self.rig.rgbd()
+        try:
+            self.landmarks = find_landmarks(frame, self.T_base_camera)
+        except MarkerNotFound as exc:
+            self._marker_failures += 1
+            if self._marker_failures >= self.config.marker_attempts:
+                raise _Stop(Outcome.MARKERS_NOT_FOUND, str(exc)) from None
+            return self._report(obs, force, message=f"retrying marker detection: {exc}")
+        T_body_probe = invert_pose(obs.T_base_flange) @ obs.T_base_probe
+        self._T_body_probe = np.eye(4) if self.model.body == "probe" else T_body_probe
+        R_W_probe = self.model.R_W_body @ self._T_body_probe[:3, :3]
+        try:
+            self.path = plan_search_path(
+                frame,
+                self.T_base_camera,
+                self.landmarks,
+                R_W_probe,
+                spacing_m=self.config.s1_spacing_m,
+            )
+        except PathOffPhantom as exc:
+            raise _Stop(Outcome.PATH_OFF_PHANTOM, str(exc)) from None
+        self._check_workspace(self.path.T_base_probe[0], "the first search waypoint")
+        self._enter(Stage.MOVE_ABOVE)
+        return self._report(obs, force, message=f"search path planned: {len(self.path)} waypoints")
+
+    def _above_first(self) -> FloatArray:
+        assert self.path is not None
+        T = self.path.T_base_probe[0].copy()
+        T[:3, 3] -= self.config.approach_height_m * T[:3, 2]  # back along the probe axis
+        return T
+
+    def _move_above(self, obs: RigObservation, force: float) -> TickReport:
+        target = self._above_first()
+        cmd = self._command(obs, target, check_box=False)
+        err = float(np.linalg.norm(obs.T_base_probe[:3, 3] - target[:3, 3]))
+        if err < 0.002 and _angle(obs.T_base_probe, target) < math.radians(1.0):
+            self._enter(Stage.APPROACH)
+        elif self._stage_tick >= self.config.move_max_ticks:
+            raise _Stop(Outcome.TIMEOUT, f"did not reach the approach pose ({1e3 * err:.0f} mm)")
+        return self._report(obs, force, command=cmd)
+
+    def _approach(self, obs: RigObservation, force: float) -> TickReport:
+        assert self.path is not None
+        cfg = self.config
+        if obs.in_contact and force > 0.5:
+            self.rig.set_admittance(True, force_n=cfg.force_n)
+            self._admittance_on = True
+            self._enter(Stage.SETTLE)
+            return self._report(obs, force, message="contact: admittance on")
+        first = self.path.T_base_probe[0]
+        axis = first[:3, 2]
+        depth = float((obs.T_base_probe[:3, 3] - first[:3, 3]) @ axis)
+        if depth > cfg.approach_max_depth_m:
+            raise _Stop(Outcome.NO_CONTACT, f"no contact {1e3 * depth:.0f} mm below the skin point")
+        target = first.copy()
+        target[:3, 3] = obs.T_base_probe[:3, 3] + cfg.approach_step_m * axis
+        cmd = self._command(obs, target, check_box=True)
+        return self._report(obs, force, command=cmd)
+
+    def _settle(self, obs: RigObservation, force: float) -> TickReport:
+        assert self.path is not None
+        cfg = self.config
+        cmd = self._command(obs, self.path.T_base_probe[0], check_box=True)
+        self._settled = self._settled + 1 if abs(force - cfg.force_n) < 1.5 else 0
+        if self._settled >= cfg.settle_ticks:
+            self.waypoint = 0
+            self._enter(Stage.S1)
+        elif self._stage_tick >= cfg.settle_max_ticks:
+            raise _Stop(Outcome.NO_CONTACT, f"contact force did not settle ({force:.1f} N)")
+        return self._report(obs, force, command=cmd)
+
+    def _xi(self, obs: RigObservation) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Image state ξ of this tick's frame (Sec. 2.1) and the segmented mask."""
+        frame = np.asarray(obs.ultrasound)
+        if not np.any(frame):  # not coupled: nothing to segment
+            return NOT_VISIBLE.copy(), np.zeros(frame.shape, dtype=bool)
+        mask = np.asarray(self.segment(frame), dtype=bool)
+        return image_state(mask), mask
+
+    def _s1(self, obs: RigObservation, force: float) -> TickReport:
+        """Algorithm 1, lines 7–19: test the frame at waypoint m, else go to m + 1."""
+        assert self.path is not None
+        cfg = self.config
+        xi, mask = self._xi(obs)
+        omega = None if cfg.omega is None else np.asarray(cfg.omega, dtype=float)
+        switch, e = switch_condition(xi, self.model.xi_r, e_c=cfg.e_c, omega=omega)
+        m = self.waypoint
+        if switch:
+            self.stage_switch_tick = self.tick
+            self.switch_waypoint = m
+            assert self.landmarks is not None and self._T_body_probe is not None
+            self.imitation = Imitation(
+                self.model,
+                strategy=cfg.strategy,
+                T_base_W=self.landmarks.T_base_W,
+                T_body_probe=self._T_body_probe,
+                rng=self.rng,
+                enbip_options={"noise_scale": cfg.observation_noise_scale, **cfg.enbip_options},
+                lookahead=cfg.lookahead_steps,
+                min_progress=cfg.min_progress_steps,
+            )
+            self._enter(Stage.S2)
+            return self._report(
+                obs,
+                force,
+                xi=xi,
+                xi_error=e,
+                waypoint=m,
+                mask=mask,
+                message=f"Eq. (1) met at waypoint {m}",
+            )
+        if m + 1 >= len(self.path):
+            raise _Stop(
+                Outcome.NO_SWITCH,
+                f"end of the search path ({len(self.path)} waypoints) without meeting Eq. (1) "
+                f"(last e = {e:.3f} > {cfg.e_c})",
+            )
+        self.waypoint = m + 1
+        cmd = self._command(obs, self.path.T_base_probe[m + 1], check_box=True)
+        return self._report(obs, force, xi=xi, xi_error=e, waypoint=m, command=cmd, mask=mask)
+
+    def _s2(self, obs: RigObservation, force: float) -> TickReport:
+        """Algorithm 1, lines 20–32."""
+        assert self.imitation is not None
+        cfg = self.config
+        if not obs.in_contact:
+            # Hold the pose: the admittance controller presses back in (Eq. 19 with F_z = 0).
+            self._lost += 1
+            if self._lost >= cfg.lost_contact_ticks:
+                raise _Stop(Outcome.LOST_CONTACT, f"contact lost for {self._lost} ticks in S2")
+            hold = self._hold if self._hold is not None else obs.T_base_probe
+            cmd = self._command(obs, hold, check_box=True)
+            return self._report(
+                obs, force, phase=self._last_phase, command=cmd, message="contact lost: holding"
+            )
+        self._lost = 0
+        xi, mask = self._xi(obs)
+        est, target = self.imitation.step(xi, obs.T_base_probe)
+        self._last_phase = est.phase
+        self._hold = target
+        e = float(np.linalg.norm(xi - self.model.xi_r))
+        if est.done:
+            self._final_pose = np.asarray(obs.T_base_probe, dtype=float).copy()
+            raise _Stop(Outcome.COMPLETED, f"phase {est.phase:.3f} reached in {est.step} steps")
+        at_end = self.imitation.commanded_phase >= 1.0 and (
+            float(np.linalg.norm(obs.T_base_probe[:2, 3] - target[:2, 3])) < 1e-3
+            and _angle(obs.T_base_probe, target) < math.radians(0.5)
+        )
+        self._end_hold = self._end_hold + 1 if at_end else 0
+        if self._end_hold >= cfg.end_hold_ticks:
+            self._final_pose = np.asarray(obs.T_base_probe, dtype=float).copy()
+            raise _Stop(
+                Outcome.END_REACHED,
+                f"the motion ended and held {self._end_hold} ticks at phase {est.phase:.3f} < 0.98",
+            )
+        if self.imitation.run.n_steps >= self._s2_budget:
+            raise _Stop(Outcome.TIMEOUT, f"S2 ran {self._s2_budget} steps, phase {est.phase:.3f}")
+        cmd = self._command(obs, target, check_box=True)
+        return self._report(
+            obs,
+            force,
+            phase=est.phase,
+            phase_velocity=est.phase_velocity,
+            xi=xi,
+            xi_error=e,
+            command=cmd,
+            prediction=est.prediction,
+            mask=mask,
+        )
+
+    # -- commands and stops ----------------------------------------------------------------
+
+    def _check_workspace(self, T_target: np.ndarray, what: str) -> None:
+        if self.landmarks is None:
+            return
+        p_W = invert_pose(self.landmarks.T_base_W) @ np.append(T_target[:3, 3], 1.0)
+        lo, hi = np.asarray(self.config.workspace_lo_W), np.asarray(self.config.workspace_hi_W)
+        if np.any(p_W[:3] < lo) or np.any(p_W[:3] > hi):
+            raise _Stop(
+                Outcome.WORKSPACE,
+                f"{what} at W ({p_W[0]:.3f}, {p_W[1]:.3f}, {p_W[2]:.3f}) m is outside the "
+                "workspace box around the phantom",
+            )
+
+    def _command(self, obs: RigObservation, target: np.ndarray, *, check_box: bool) -> FloatArray:
+        cfg = self.config
+        if not np.all(np.isfinite(target)):
+            raise _Stop(Outcome.IK_FAILURE, "non-finite target pose")
+        if check_box:
+            self._check_workspace(target, "target")
+        # The admittance controller owns base z (Eq. 20): leave that component to the rig.
+        free = np.array([0.0, 0.0, 1.0]) if self._admittance_on else None
+        cmd = limit_step(
+            obs.T_base_probe,
+            target,
+            max_step_m=cfg.max_step_m,
+            max_rot_rad=math.radians(cfg.max_rot_step_deg),
+            free_axis=free,
+        )
+        try:
+            self.rig.command_pose(cmd)
+        except Exception as exc:  # the rig refused: unreachable (IK) or malformed
+            raise _Stop(Outcome.IK_FAILURE, f"{type(exc).__name__}: {exc}") from None
+        return cmd
+
+    def _begin_stop(self, obs: RigObservation, outcome: Outcome, message: str) -> TickReport:
+        self._outcome = outcome
+        self._message = message
+        if self._final_pose is None:
+            self._final_pose = np.asarray(obs.T_base_probe, dtype=float).copy()
+        with contextlib.suppress(Exception):  # already off or rig unhappy: retract anyway
+            self.rig.set_admittance(False)
+        self._admittance_on = False
+        self._retract_start_z = float(obs.T_base_probe[2, 3])
+        self._enter(Stage.RETRACT)
+        self._tick_stage = Stage.RETRACT
+        return self._report(obs, contact_force(obs), phase=self._last_phase, message=message)
+
+    def _retract(self, obs: RigObservation, force: float) -> TickReport:
+        cfg = self.config
+        lifted = float(obs.T_base_probe[2, 3]) - self._retract_start_z
+        if not obs.in_contact and (lifted >= cfg.retract_height_m - 1e-3 or not self._ever_contact):
+            return self._finish(obs, force, retracted=True)
+        if self._stage_tick >= cfg.retract_max_ticks:
+            return self._finish(obs, force, retracted=not obs.in_contact)
+        target = np.asarray(obs.T_base_probe, dtype=float).copy()
+        target[2, 3] += cfg.retract_step_m
+        try:
+            self.rig.command_pose(target)
+        except Exception:  # cannot lift further: hold still
+            self.rig.stop()
+            return self._finish(obs, force, retracted=not obs.in_contact)
+        return self._report(obs, force, command=target, message="retracting")
+
+    def _finish(self, obs: RigObservation, force: float, *, retracted: bool) -> TickReport:
+        assert self._outcome is not None
+        self._retracted = retracted
+        self._enter(Stage.DONE)
+        self._tick_stage = Stage.DONE
+        run = self.imitation.run if self.imitation is not None else None
+        self.result = ScanResult(
+            outcome=self._outcome,
+            message=self._message,
+            ticks=self.tick + 1,
+            stage_switch_tick=self.stage_switch_tick,
+            switch_waypoint=self.switch_waypoint,
+            inference_steps=run.n_steps if run is not None else 0,
+            final_phase=self._last_phase,
+            T_base_probe_final=self._final_pose,
+            enbip_step_s=tuple(self.imitation.step_s) if self.imitation is not None else (),
+            retracted=retracted,
+        )
+        return self._report(obs, force, message=f"done: {self._outcome.value}")
+
+
+def _angle(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    R = T_a[:3, :3].T @ T_b[:3, :3]
+    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def run_policy(
+    rig: Rig,
+    policy: ScanPolicy,
+    *,
+    on_tick: Callable[[RigObservation, TickReport], None] | None = None,
+    max_ticks: int = 20000,
+) -> ScanResult:
+    """The headless loop: step the policy on each observation, then advance the rig one tick.
+
+    `on_tick` sees each observation with the report computed from it (record it there).
+    """
+    obs = rig.observe()
+    for _ in range(max_ticks):
+        report = policy.step(obs)
+        if on_tick is not None:
+            on_tick(obs, report)
+        if policy.done:
+            break
+        obs = rig.tick()
+    else:
+        policy.request_stop(f"the loop ran {max_ticks} ticks")
+        while not policy.done:
+            policy.step(obs)
+            obs = rig.tick()
+    assert policy.result is not None
+    return policy.result
+
+
+def probe_quat(T: np.ndarray) -> FloatArray:
+    """wxyz quaternion of a pose's rotation."""
+    return np.asarray(quat_from_matrix(np.asarray(T, dtype=float)[:3, :3]), dtype=float)

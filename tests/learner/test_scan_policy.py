@@ -1,0 +1,258 @@
+"""The scan policy (Algorithm 1) on a tiny fake rig: the happy path, Eq. (1) switching, and
+every safety stop ending with the probe retracted."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _scan_fake_rig import (
+    LEFT,
+    NAVEL,
+    RIGHT,
+    FakeRig,
+    T_base_camera,
+    T_base_W,
+    make_demos,
+    make_model,
+    segment,
+)
+
+from learner.enbip import EnBIP
+from learner.scan import (
+    MarkerNotFound,
+    Outcome,
+    ScanConfig,
+    ScanModel,
+    ScanModelError,
+    ScanPolicy,
+    Stage,
+    Strategy,
+    find_landmarks,
+    limit_step,
+    observed_mask,
+    plan_search_path,
+    run_policy,
+    switch_condition,
+)
+
+
+@pytest.fixture(scope="module")
+def model() -> ScanModel:
+    return make_model()
+
+
+def _run(model, rig, *, config=None, hook=None, seed=0, seg=segment):
+    policy = ScanPolicy(
+        rig, model, seg, T_base_camera(), config=config, rng=np.random.default_rng(seed)
+    )
+    reports = []
+
+    def on_tick(obs, report):
+        reports.append(report)
+        if hook is not None:
+            hook(rig, policy, report)
+
+    result = run_policy(rig, policy, on_tick=on_tick, max_ticks=3000)
+    return result, reports
+
+
+def _assert_retracted(rig: FakeRig) -> None:
+    obs = rig.observe()
+    assert not obs.in_contact
+    assert obs.wrench_filtered[2] < 0.5
+    assert rig.T[2, 3] - rig.surface_z(rig.T[0, 3], rig.T[1, 3]) > 0.01
+    assert not rig.admittance
+
+
+def test_full_scan_completes_switching_at_the_first_waypoint_meeting_eq1(model) -> None:
+    rig = FakeRig(seed=1)
+    result, reports = _run(model, rig)
+    assert result.outcome is Outcome.COMPLETED, result.message
+    assert result.final_phase >= 0.98 and result.inference_steps > 20
+    _assert_retracted(rig)
+    s1 = [r for r in reports if r.stage is Stage.S1]
+    switch = next(r for r in reports if r.message.startswith("Eq. (1) met"))
+    assert switch.xi_error <= 0.025
+    assert all(r.xi_error > 0.025 for r in s1 if r.tick < switch.tick)
+    assert switch.stage is Stage.S1 and switch is s1[-1]
+    assert [r.waypoint for r in s1] == list(range(len(s1)))
+    assert switch.waypoint == result.switch_waypoint == len(s1) - 1
+    assert result.stage_switch_tick == switch.tick
+    # The demos start where the liver has just appeared (base x ≈ 0.112 m).
+    assert abs(result.T_base_probe_final[0, 3] - 0.162) < 0.005
+    s2 = [r for r in reports if r.stage is Stage.S2 and r.prediction is not None]
+    assert all(0.0 <= r.phase <= 1.0 for r in s2)
+    assert np.all(np.diff([r.phase for r in s2]) > -0.05)
+
+
+def test_every_command_respects_the_step_limit(model) -> None:
+    rig = FakeRig(seed=2)
+    policy = ScanPolicy(
+        rig,
+        model,
+        segment,
+        T_base_camera(),
+        config=ScanConfig(max_step_m=0.003),
+        rng=np.random.default_rng(0),
+    )
+    steps = []
+
+    def on_tick(obs, report):
+        if report.command is not None and report.stage is not Stage.RETRACT:
+            d = report.command[:3, 3] - obs.T_base_probe[:3, 3]
+            steps.append(np.linalg.norm(d[:2]) if policy.admittance_on else np.linalg.norm(d))
+
+    run_policy(rig, policy, on_tick=on_tick)
+    assert len(steps) > 100
+    assert max(steps) <= 0.003 + 1e-9
+
+
+def test_landmarks_frame_w_and_the_search_path() -> None:
+    rig = FakeRig(seed=11)
+    frame = rig.rgbd()
+    lm = find_landmarks(frame, T_base_camera())
+    for name, truth in (("navel", NAVEL), ("left_nipple", LEFT), ("right_nipple", RIGHT)):
+        assert np.linalg.norm(lm.base[name] - truth) < 0.002
+    np.testing.assert_allclose(lm.T_base_W, T_base_W(), atol=0.01)
+    R_W_probe = T_base_W()[:3, :3].T @ np.diag([1.0, -1.0, -1.0])  # probe pointing down
+    path = plan_search_path(frame, T_base_camera(), lm, R_W_probe)
+    assert 250 < len(path) < 300  # ≈ 1 mm spacing over the 27 cm navel → nipple midpoint
+    assert np.linalg.norm(path.points_base[0] - NAVEL) < 0.003
+    assert np.linalg.norm(path.points_base[-1] - (LEFT + RIGHT) / 2) < 0.003
+    assert np.abs(path.points_base[:, 2]).max() < 0.002  # heights from the depth image
+    np.testing.assert_allclose(path.T_base_probe[5, :3, :3], np.diag([1.0, -1.0, -1.0]), atol=0.02)
+    assert switch_condition(np.zeros(6), np.full(6, 0.01))[0]
+    assert not switch_condition(np.zeros(6), np.full(6, 0.011))[0]
+    rig.hidden_markers = (0,)
+    with pytest.raises(MarkerNotFound, match="navel"):
+        find_landmarks(rig.rgbd(), T_base_camera())
+
+
+def test_force_ceiling_is_a_protective_stop(model) -> None:
+    def push(rig, policy, report):  # the probe meets something hard halfway along the path
+        if report.stage is Stage.S1 and report.waypoint == 40:
+            rig.extra_force_n = 15.0
+
+    rig = FakeRig(seed=3)
+    result, _ = _run(model, rig, hook=push)
+    assert result.outcome is Outcome.FORCE_LIMIT
+    assert "ceiling" in result.message
+    _assert_retracted(rig)
+
+
+def test_hidden_marker_stops_before_touching(model) -> None:
+    rig = FakeRig(seed=4, hidden_markers=(1,))
+    result, _ = _run(model, rig)
+    assert result.outcome is Outcome.MARKERS_NOT_FOUND
+    assert "left_nipple" in result.message
+    assert rig.commands == []
+    assert result.retracted and not rig.observe().in_contact
+
+
+def test_unreachable_target_stops_and_retracts(model) -> None:
+    rig = FakeRig(seed=5)
+    rig.reach_max_x = 0.05  # the S1 path runs to x = 0.27
+    result, _ = _run(model, rig)
+    assert result.outcome is Outcome.IK_FAILURE
+    assert "beyond reach" in result.message
+    _assert_retracted(rig)
+
+
+def test_workspace_box_stops_and_retracts(model) -> None:
+    rig = FakeRig(seed=6)
+    cfg = ScanConfig(workspace_hi_W=(0.2, 0.05, 0.25))  # y_W (cranial) only up to 5 cm
+    result, _ = _run(model, rig, config=cfg)
+    assert result.outcome is Outcome.WORKSPACE
+    assert "workspace box" in result.message
+    _assert_retracted(rig)
+
+
+def test_lost_contact_in_s2_stops_and_a_short_loss_is_recovered(model) -> None:
+    def drop(depth):
+        def hook(rig, policy, report):
+            if report.stage is Stage.S2 and rig.skin_drop_m == 0.0:
+                rig.skin_drop_m = depth
+
+        return hook
+
+    rig = FakeRig(seed=7)
+    result, reports = _run(model, rig, hook=drop(0.3))
+    assert result.outcome is Outcome.LOST_CONTACT
+    assert any(r.message == "contact lost: holding" for r in reports)
+    _assert_retracted(rig)
+    rig = FakeRig(seed=7)
+    result, reports = _run(model, rig, hook=drop(0.012))  # admittance presses back in
+    assert result.outcome is Outcome.COMPLETED
+    assert any(r.message == "contact lost: holding" for r in reports)
+
+
+def test_path_off_the_phantom(model) -> None:
+    rig = FakeRig(seed=8)
+    rig.depth_hole_x = (0.10, 0.12)
+    result, _ = _run(model, rig)
+    assert result.outcome is Outcome.PATH_OFF_PHANTOM
+    assert "no depth" in result.message
+
+
+def test_operator_stop_and_internal_errors_retract(model) -> None:
+    def stop(rig, policy, report):
+        if report.stage is Stage.S1 and report.waypoint == 20:
+            policy.request_stop()
+
+    rig = FakeRig(seed=9)
+    result, _ = _run(model, rig, hook=stop)
+    assert result.outcome is Outcome.STOPPED
+    _assert_retracted(rig)
+
+    def broken(frame):
+        raise RuntimeError("segmentation network crashed")
+
+    rig = FakeRig(seed=9)
+    result, _ = _run(model, rig, seg=broken)
+    assert result.outcome is Outcome.ERROR
+    assert "segmentation network crashed" in result.message
+    _assert_retracted(rig)
+
+
+@pytest.mark.parametrize("strategy", list(Strategy))
+def test_every_strategy_finishes_on_the_fake_rig(model, strategy) -> None:
+    rig = FakeRig(seed=10)
+    result, _ = _run(model, rig, config=ScanConfig(strategy=strategy))
+    assert result.outcome in (Outcome.COMPLETED, Outcome.END_REACHED), result.message
+    assert abs(result.T_base_probe_final[0, 3] - 0.162) < 0.006
+
+
+def test_limit_step_bounds_translation_and_rotation() -> None:
+    a = np.eye(4)
+    b = np.eye(4)
+    b[:3, 3] = [0.03, 0.04, 0.10]
+    c, s = math.cos(0.5), math.sin(0.5)
+    b[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = limit_step(a, b, max_step_m=0.005, max_rot_rad=0.1)
+    assert np.linalg.norm(out[:3, 3]) == pytest.approx(0.005)
+    assert math.acos((np.trace(out[:3, :3]) - 1) / 2) == pytest.approx(0.1)
+    free = limit_step(a, b, max_step_m=0.005, max_rot_rad=1.0, free_axis=np.array([0, 0, 1.0]))
+    assert free[2, 3] == pytest.approx(0.10)
+    assert np.linalg.norm(free[:2, 3]) == pytest.approx(0.005)
+    np.testing.assert_allclose(free[:3, :3], b[:3, :3], atol=1e-12)
+    near = limit_step(a, a, max_step_m=0.005, max_rot_rad=0.1)
+    np.testing.assert_allclose(near, a)
+
+
+def test_strategy_masks_and_model_metadata() -> None:
+    assert observed_mask("a").all()
+    assert observed_mask(Strategy.B).tolist() == [False] * 6 + [True] * 6
+    assert observed_mask("C").tolist() == [True] * 6 + [False] * 6
+    assert observed_mask("D").sum() == 3
+    with pytest.raises(ValueError, match="'E'"):
+        observed_mask("E")
+    demos, _, _ = make_demos(3)
+    with pytest.raises(ScanModelError, match="no scan metadata"):
+        ScanModel.from_enbip(EnBIP.fit(demos, n_basis=8))
+    bad = EnBIP.fit(
+        [d[:, :6] for d in demos], n_basis=8, metadata={"q_r_wxyz": [1, 0, 0, 0], "xi_r": [0] * 6}
+    )
+    with pytest.raises(ScanModelError, match="D = 6"):
+        ScanModel.from_enbip(bad)

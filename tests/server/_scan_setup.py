@@ -1,0 +1,68 @@
+"""Fast set-up for the scan tests: scripted demos imaged by the ultrasound simulator directly
+(no arm physics), stored as demo sessions through the real recorder, and a stand-in segmenter.
+
+Recording 50 demos through the arm takes minutes; the tests need a handful in seconds. The
+segmenter stand-in returns the simulator's ground-truth mask: it replaces a trained network in
+tests only (the commands always load a trained one).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from learner.image_state import image_state
+from server.recorder import Recorder, TickSample
+from server.session_schema import LandmarkSource, Outcome, SessionKind, SessionSource
+from sim.phantom import Phantom
+from sim.sonographer import scripted_demo
+from sim.ultrasound import UltrasoundSim
+from sim.ur3 import T_flange_probe
+
+
+def record_fast_demos(data_root: Path, *, count: int = 8, placement: str = "A") -> list[Path]:
+    """`count` scripted demos recorded as demo sessions (kind=demo, source=scripted)."""
+    phantom = Phantom(placement)
+    us = UltrasoundSim(phantom, seed=0)
+    T_probe_flange = np.linalg.inv(T_flange_probe)
+    paths = []
+    for i in range(count):
+        demo = scripted_demo(phantom, seed=100 + i, us=us)
+        rec = Recorder.start(
+            data_root,
+            kind=SessionKind.DEMO,
+            source=SessionSource.SCRIPTED,
+            operator="test",
+            placement=placement,
+            landmarks_base=phantom.markers_base(),
+            landmark_source=LandmarkSource.PHANTOM_TRUTH,
+            drop_when_busy=False,
+            durable=False,
+        )
+        for t, T in zip(demo.t_s, demo.T_base_probe, strict=True):
+            frame = us.frame(T, t_s=float(t))
+            mask = np.asarray(frame.liver_mask, dtype=bool)
+            wrench = np.array([0.0, 0.0, 14.0, 0.0, 0.0, 0.0])
+            rec.on_tick(
+                TickSample(
+                    t_s=float(t),
+                    T_base_probe=T,
+                    T_base_flange=T @ T_probe_flange,
+                    wrench_raw=wrench,
+                    wrench_filtered=wrench,
+                    in_contact=True,
+                    liver_mask=mask,
+                    image_state=image_state(mask),
+                    pose_command=T,
+                    admittance_force_n=14.0,
+                )
+            )
+        paths.append(rec.finish(outcome=Outcome.GOOD).path)
+    return paths
+
+
+def truth_segmenter(rig: Any) -> Any:
+    """Stand-in for a trained network: the simulator's ground-truth mask of the current frame."""
+    return lambda frame: rig.observe().liver_mask_truth

@@ -1,0 +1,126 @@
+"""The autonomous scan end to end on the real simulated lab: training from demo sessions,
+hand-eye calibration, full scans at placements A and B, recording, evaluation smoke run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from _scan_setup import record_fast_demos, truth_segmenter
+
+from learner.scan import ScanConfig
+from server.cli import main
+from server.evaluate_scan import evaluate, repeatability
+from server.scan_runner import CLEAR_VIEW_M, load_or_calibrate, run_scan
+from server.sessions import load_session
+from sim.rig import SimRig
+
+REPORT_KEYS = {
+    "success", "outcome", "stage_switch_tick", "inference_steps", "final_position_m",
+    "final_wxyz", "plane_error_mm", "plane_error_deg", "force_steady_mean_n",
+    "force_steady_std_n", "force_max_n", "duration_s", "session",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scan")
+    record_fast_demos(root, count=8)
+    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
+    return root
+
+
+def test_train_enbip_stores_a_versioned_model_with_its_data(data, capsys) -> None:
+    models = sorted((data / "models").glob("enbip-*"))
+    assert len(models) == 1
+    meta = json.loads((models[0] / "meta.json").read_text())
+    assert meta["n_demos"] == 8 and meta["n_basis"] == 15 and len(meta["sessions"]) == 8
+    assert meta["body"] == "flange" and len(meta["q_r_wxyz"]) == 4 and len(meta["xi_r"]) == 6
+    assert main(["train", "enbip", "--data", str(data), "--sessions", "nope"]) == 2
+    assert "nope" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_calibration_is_accurate_stored_and_reused(data) -> None:
+    with SimRig("A", seed=3) as rig:
+        cal, record = load_or_calibrate(data, rig)
+    assert record["n_views"] >= 20
+    assert record["truth_error_mm"] < 3.0 and record["truth_error_deg"] < 0.3
+    with SimRig("B", seed=4) as rig:
+        again, _ = load_or_calibrate(data, rig)
+    np.testing.assert_array_equal(again.T_base_camera, cal.T_base_camera)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("placement", ["A", "B"])
+def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
+    report = run_scan(data, placement=placement, seed=1, segmenter_factory=truth_segmenter)
+    out = report.to_json()
+    assert REPORT_KEYS <= set(out)
+    assert report.success, out
+    assert report.retracted and report.stage_switch_tick > 0 and report.inference_steps > 50
+    assert report.plane_error_mm < 5.0 and report.plane_error_deg < 5.0
+    assert abs(report.force_steady_mean_n - 14.0) < 1.0 and report.force_max_n < 25.0
+    json.dumps(out)  # finite or None everywhere
+    session = load_session(report.session)
+    assert str(session.info.kind) == "scan" and str(session.info.source) == "autonomous"
+    assert session.ticks == report.ticks
+    assert np.isfinite(session.scan_phase).sum() >= report.inference_steps - 1
+
+
+@pytest.mark.slow
+def test_markers_out_of_view_and_an_unreachable_target_end_retracted(data) -> None:
+    # The phantom pushed to the foot of the bed: the nipple markers leave the camera's view.
+    report = run_scan(
+        data, placement="0.06,0.40,0", seed=2, segmenter_factory=truth_segmenter, record=False
+    )
+    assert report.outcome == "markers_not_found" and "left_nipple" in report.message
+    assert report.retracted and not report.success
+    # A target beyond the arm's reach: the rig refuses it, the policy stops.
+    cfg = ScanConfig(clear_view_position_m=(0.0, 0.3, 0.9))
+    report = run_scan(data, seed=2, segmenter_factory=truth_segmenter, config=cfg, record=False)
+    assert report.outcome == "ik_failure" and "reach" in report.message
+    assert report.retracted
+
+
+@pytest.mark.slow
+def test_pressing_too_hard_is_a_protective_stop_that_retracts(data) -> None:
+    # An admittance target above the 25 N ceiling: the probe presses until the policy stops it.
+    cfg = ScanConfig(force_n=30.0, clear_view_position_m=CLEAR_VIEW_M)
+    report = run_scan(data, seed=3, segmenter_factory=truth_segmenter, config=cfg, record=False)
+    assert report.outcome == "protective_stop_force"
+    assert report.retracted and 25.0 < report.force_max_n < 32.0
+
+
+def test_scan_command_without_a_model_says_how_to_get_one(tmp_path, capsys) -> None:
+    assert main(["scan", "--data", str(tmp_path), "--json"]) == 2
+    assert "liverscan train enbip" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_evaluate_scan_smoke_writes_table_and_figures(data, tmp_path) -> None:
+    report = evaluate(
+        data, strategies=["A"], runs=2, out=tmp_path, fig11=False,
+        segmenter_factory=truth_segmenter,
+    )  # fmt: skip
+    row = report["table3"]["A"]
+    assert row["runs"] == 2
+    for name in (
+        "report.md",
+        "report.json",
+        "fig7_predicted_z.png",
+        "fig10_force_position.png",
+        "fig8_states.png",
+        "fig9_phase.png",
+    ):
+        assert (tmp_path / name).is_file(), name
+    assert "| A |" in (tmp_path / "report.md").read_text()
+
+
+def test_repeatability_matches_eqs_21_to_23() -> None:
+    p = np.array([[0.0, 0.0, 0.0], [0.002, 0.0, 0.0]])
+    q = np.array([[1.0, 0.0, 0.0, 0.0], [np.cos(0.005), np.sin(0.005), 0.0, 0.0]])
+    e_p, e_q = repeatability(p, q)
+    assert e_p == pytest.approx(np.sqrt(2 * 0.001**2 / 1))
+    assert e_q == pytest.approx(np.sqrt(2 * 0.005**2))  # ϑ = 2‖Log‖ = 0.005 each side
