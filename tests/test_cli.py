@@ -74,3 +74,17 @@ def test_data_is_kept_at_any_level(argv: list[str]) -> None:
 
 def test_data_defaults_to_recordings() -> None:
     assert build_parser().parse_args(["bench", "lab"]).data == Path("recordings")
+
+
+def test_readme_commands_parse() -> None:
+    """Every `liverscan …` line in the README is a valid command line (it cannot rot)."""
+    lines = [
+        line.split("#")[0].split()
+        for line in (ROOT / "README.md").read_text().splitlines()
+        if line.startswith(".venv/bin/liverscan ")
+    ]
+    assert len(lines) >= 10
+    parser = build_parser()
+    for argv in lines:
+        args = parser.parse_args(argv[1:])
+        assert callable(args.func), argv
