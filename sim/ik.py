@@ -17,13 +17,11 @@ import numpy as np
 
 from sim.errors import UnreachableError
 from sim.ur3 import (
-    DH_A,
-    DH_ALPHA,
-    DH_D,
     JOINT_LOWER_RAD,
     JOINT_UPPER_RAD,
     REST_JOINTS_RAD,
     T_flange_probe,
+    dh_frames,
 )
 
 
@@ -67,20 +65,7 @@ def pose_error(T_target: np.ndarray, T: np.ndarray) -> tuple[float, float]:
 
 def fk_frames(q: np.ndarray) -> list[np.ndarray]:
     """The 7 DH frames T_0 (base) ... T_6 (flange) for joints q (6,)."""
-    frames = [np.eye(4)]
-    T = np.eye(4)
-    for qi, d, a, al in zip(q, DH_D, DH_A, DH_ALPHA, strict=True):
-        cq, sq, ca, sa = math.cos(qi), math.sin(qi), math.cos(al), math.sin(al)
-        T = T @ np.array(
-            [
-                [cq, -sq * ca, sq * sa, a * cq],
-                [sq, cq * ca, -cq * sa, a * sq],
-                [0.0, sa, ca, d],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
-        frames.append(T)
-    return frames
+    return dh_frames(q)
 
 
 def probe_pose(q: np.ndarray) -> np.ndarray:

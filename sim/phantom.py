@@ -307,6 +307,18 @@ class Phantom:
             "right_nipple": (0.27 * s, -0.10 * s),
         }
 
+    def params(self) -> dict[str, float]:
+        """Placement and patient parameters, as recorded in session metadata."""
+        pl = self.placement
+        return {
+            "x_m": pl.x_m,
+            "y_m": pl.y_m,
+            "yaw_deg": pl.yaw_deg,
+            "scale": self.scale,
+            "breathing_amplitude_mm": self.breathing_amplitude_mm,
+            "breathing_period_s": self.breathing_period_s,
+        }
+
     def markers_base(self) -> dict[str, np.ndarray]:
         """(3,) base-frame marker centres on the skin, keyed navel/left_nipple/right_nipple."""
         return {k: self.skin_point_base(x, y) for k, (x, y) in self.markers_phantom_xy().items()}

@@ -60,11 +60,12 @@ HOME_JOINTS_RAD = np.array([1.9547, -1.5724, -2.0148, -1.1252, 1.5708, 0.3839])
 REST_JOINTS_RAD = np.array([1.9547, -1.7713, -2.1979, -0.7432, 1.5708, 0.3839])
 
 
-def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
-    """(4, 4) pose of the flange (`tool0`) in the base frame from the official UR3 DH table.
+def dh_frames(q: np.ndarray) -> list[np.ndarray]:
+    """The 7 DH frames T_0 (base) ... T_6 (flange) for joints q (6,), official UR3 table.
 
     Standard DH: T = prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i).
     """
+    frames = [np.eye(4)]
     T = np.eye(4)
     for qi, d, a, al in zip(np.asarray(q, dtype=float), DH_D, DH_A, DH_ALPHA, strict=True):
         cq, sq, ca, sa = math.cos(qi), math.sin(qi), math.cos(al), math.sin(al)
@@ -76,7 +77,13 @@ def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
                 [0.0, 0.0, 0.0, 1.0],
             ]
         )
-    return T
+        frames.append(T)
+    return frames
+
+
+def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
+    """(4, 4) pose of the flange (`tool0`) in the base frame from the official UR3 DH table."""
+    return dh_frames(q)[-1]
 
 
 def ur_description_dir() -> Path:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
+from learner.system_state import SYSTEM_STATE_NAMES
 from server.studio.us_view import set_value
 
 if TYPE_CHECKING:
@@ -15,20 +16,7 @@ if TYPE_CHECKING:
 
 
 # y = [xi, p, zeta] (Sec. 2.2.1)
-DIMENSIONS = (
-    "s",
-    "c_x",
-    "c_y",
-    "theta",
-    "l",
-    "b",
-    "p_x",
-    "p_y",
-    "p_z",
-    "zeta_x",
-    "zeta_y",
-    "zeta_z",
-)
+DIMENSIONS = SYSTEM_STATE_NAMES
 
 
 class TrainTab:
