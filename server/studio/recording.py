@@ -93,9 +93,12 @@ class Take:
                 self.loop.remove_listener(self._on_tick)
             elif self.state != TakeState.STOPPED:
                 raise Conflict("no take to keep: record one first")
-            rec, self._recorder = self._recorder, None
-            self.state = TakeState.IDLE
+            rec = self._recorder
+            self.state = TakeState.STOPPED
+            # Idle only once the file is final: a failed finish leaves the take to retry or discard.
             finished = rec.finish(outcome=outcome, notes=notes)
+            self._recorder = None
+            self.state = TakeState.IDLE
             return {
                 "id": finished.info.id,
                 "path": str(finished.path),
