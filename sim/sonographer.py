@@ -34,7 +34,7 @@ __all__ = [
     "search_path_base",
 ]
 
-LIVER_VISIBLE_MIN_PX = 30  # liver "appears" once the ground-truth mask has this many pixels
+LIVER_VISIBLE_MIN_PX = 500  # liver "appears": 0.8 % of the frame, clearly in view (not a sliver)
 MAX_LINEAR_SPEED_M_S = 0.08  # demos stay well under the 0.1 m/s studio limit
 MAX_ANGULAR_SPEED_RAD_S = 0.4  # and under 0.5 rad/s
 PATH_STEP_M = 0.002

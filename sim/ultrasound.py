@@ -86,6 +86,8 @@ TISSUE_ACOUSTICS: dict[Tissue, TissueAcoustics] = {
 }
 _SPECULAR_GAIN = 30.0  # amplitude of a unit-reflectance interface, relative to liver = 1
 _CAPSULE_ECHO = 3.0  # extra specular amplitude of the liver capsule
+VISIBLE_DB = 20.0  # the ground-truth mask: liver shown within this of its normal brightness
+_VISIBLE_AMPLITUDE = float(10 ** (-VISIBLE_DB / 20))
 
 
 def _lut(attr: str) -> np.ndarray:
@@ -289,9 +291,30 @@ class UltrasoundSim:
         lab, tissue = ph.sample_unit_axes(x, y, z, t_s)
         return coupling, lab, tissue
 
-    def _scan_mask(self, lab: np.ndarray, coupling: np.ndarray) -> np.ndarray:
+    def _transmission(self, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gel-filled labels, label pairs and the two-way transmission reaching each sample."""
+        # coupling gel: air between the face and the (voxelised) skin reads as skin
+        lead = self._sample_idx < np.argmax(lab != Tissue.AIR, axis=1)[:, None]
+        lab = np.where(lead, np.uint8(Tissue.SKIN), lab)
+        # transmission: attenuation and reflection losses accumulated along each line
+        lab16 = np.minimum(lab, 15).astype(np.intp)
+        prev = np.concatenate([lab16[:, :1], lab16[:, :-1]], axis=1)
+        pair = prev * 16 + lab16
+        loss = self._pair_loss[pair]
+        cum = np.cumsum(loss, axis=1, dtype=np.float32)
+        cum -= loss  # loss up to (not including) each sample
+        return lab16, pair, np.exp(-cum)
+
+    def _scan_mask(self, lab16: np.ndarray, coupling: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """The visible liver: liver samples displayed within `VISIBLE_DB` of normal liver.
+
+        Liver hidden in a rib or gas shadow, or on a line too weakly coupled to show anything,
+        is not in the mask: an annotator marks the liver that the image shows.
+        """
         n_px = self.config.image_px
-        liver_polar = (lab == Tissue.LIVER) & (coupling > 0)[:, None]
+        level = (self._echo[Tissue.LIVER] * trans) * self._tgc[None, :]
+        level *= (coupling**2).astype(np.float32)[:, None]
+        liver_polar = (lab16 == Tissue.LIVER) & (level >= _VISIBLE_AMPLITUDE)
         return liver_polar.reshape(-1)[self._nearest].reshape(n_px, n_px) & self._inside
 
     def liver_mask(self, T_base_probe: np.ndarray, *, t_s: float = 0.0) -> np.ndarray:
@@ -299,7 +322,8 @@ class UltrasoundSim:
         coupling, lab, _ = self._polar_labels(T_base_probe, t_s)
         if lab is None:
             return np.zeros((self.config.image_px,) * 2, dtype=bool)
-        return self._scan_mask(lab, coupling)
+        lab16, _, trans = self._transmission(lab)
+        return self._scan_mask(lab16, coupling, trans)
 
     def frame(self, T_base_probe: np.ndarray, *, t_s: float = 0.0) -> UltrasoundFrame:
         """Image the phantom with the probe at `T_base_probe` at time `t_s`.
@@ -315,11 +339,8 @@ class UltrasoundSim:
             zeros = np.zeros((n_px, n_px), dtype=np.uint8)
             polar0 = np.zeros((L, S), dtype=np.uint8)
             return UltrasoundFrame(zeros, zeros.astype(bool), 0.0, coupling, polar0)
-        lab = lab_or_none
+        lab16, pair, trans = self._transmission(lab_or_none)
         tx, ty, tz = tissue
-        # coupling gel: air between the face and the (voxelised) skin reads as skin
-        lead = self._sample_idx < np.argmax(lab != Tissue.AIR, axis=1)[:, None]
-        lab = np.where(lead, np.uint8(Tissue.SKIN), lab)
         # tissue-fixed speckle: a stored complex Gaussian field at the tissue coordinates
         bx, by, bz = self._speckle_bits
         inv = 1.0 / cfg.speckle_cell_m
@@ -329,14 +350,6 @@ class UltrasoundSim:
         flat |= (tz * inv).astype(np.int64) & ((1 << bz) - 1)
         g_re = self._speckle_re[flat]
         g_im = self._speckle_im[flat]
-        # transmission: attenuation and reflection losses accumulated along each line
-        lab16 = np.minimum(lab, 15).astype(np.intp)
-        prev = np.concatenate([lab16[:, :1], lab16[:, :-1]], axis=1)
-        pair = prev * 16 + lab16
-        loss = self._pair_loss[pair]
-        cum = np.cumsum(loss, axis=1, dtype=np.float32)
-        cum -= loss  # loss up to (not including) each sample
-        trans = np.exp(-cum)
         amp = self._echo[lab16] * trans
         spec = self._pair_spec[pair] * trans
         # reverberation behind the first gas on each line
@@ -359,5 +372,5 @@ class UltrasoundSim:
         db += np.float32(255.0 * (1.0 - self._top_db / cfg.dynamic_range_db))
         polar = np.clip(db, 0, 255).astype(np.uint8)
         image = cv2.remap(polar, self._map1, self._map2, cv2.INTER_LINEAR, borderValue=0)
-        mask = self._scan_mask(lab, coupling)
+        mask = self._scan_mask(lab16, coupling, trans)
         return UltrasoundFrame(image, mask, float(np.mean(coupling)), coupling, polar)

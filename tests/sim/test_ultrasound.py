@@ -69,9 +69,23 @@ def test_mask_equals_labels_sampled_at_the_same_pixels(phantom: Phantom, us: Ult
         f = us.frame(T)
         pts, inside = us.pixel_points_base(T)
         truth = (phantom.labels_at_base(pts) == Tissue.LIVER) & inside
-        assert np.array_equal(f.liver_mask, truth)
-        assert np.array_equal(us.liver_mask(T), truth)  # the mask-only fast path agrees
-        assert f.liver_mask.any()
+        # the mask is the liver at those pixels; here nothing shadows it, so (almost) all of it
+        assert not (f.liver_mask & ~truth).any()
+        assert f.liver_mask.sum() >= 0.9 * truth.sum() > 1000
+        assert np.array_equal(us.liver_mask(T), f.liver_mask)  # the mask-only fast path agrees
+
+
+def test_mask_leaves_out_liver_hidden_in_a_rib_shadow(phantom: Phantom, us: UltrasoundSim) -> None:
+    R = phantom.longitudinal_orientation_base(0.0)
+    T = phantom.probe_on_skin_base(0.15, -0.115, R)  # a rib crosses the fan
+    f = us.frame(T)
+    pts, inside = us.pixel_points_base(T)
+    truth = (phantom.labels_at_base(pts) == Tissue.LIVER) & inside
+    hidden = truth & ~f.liver_mask
+    assert not (f.liver_mask & ~truth).any()
+    assert hidden.sum() > 0.2 * truth.sum()  # a good part of this liver lies in the shadow
+    assert f.image[hidden].mean() < 10 < 30 < f.image[f.liver_mask].mean()
+    assert np.array_equal(us.liver_mask(T), f.liver_mask)
 
 
 def test_speckle_is_tissue_fixed(phantom: Phantom, us: UltrasoundSim) -> None:
