@@ -52,7 +52,12 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--epochs", type=int, default=15, help="most epochs (default 15)")
     p.add_argument("--batch-size", type=int, default=8, help="frames per step (default 8)")
-    p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=2e-3,
+        help="AdamW learning rate (default 2e-3: twice [16]'s, for a budget of tens of epochs)",
+    )
     p.add_argument(
         "--patience",
         type=int,

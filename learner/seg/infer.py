@@ -207,28 +207,63 @@ class Segmenter:
 
     def predict_proba(self, frame: np.ndarray) -> np.ndarray:
         """Liver probability per pixel, float32 (H, W), of a uint8 (H, W) frame."""
-        frame = np.asarray(frame)
-        if frame.dtype != np.uint8 or frame.ndim != 2 or min(frame.shape) < 8:
-            raise SegModelError(
-                f"a frame must be a uint8 (H, W) B-mode image; got {frame.dtype} {frame.shape}"
-            )
-        h, w = frame.shape
+        frame = _check_frame(frame)
         if not frame.any():  # no acoustic coupling: a black frame shows no liver
-            return np.zeros((h, w), np.float32)
-        size = int(self.meta.get("input_size", INPUT_SIZE))
-        img = (
-            frame
-            if (h, w) == (size, size)
-            else cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
-        )
-        x = torch.from_numpy(img).to(torch.float32).div_(255.0)[None, None]
-        x = x.contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode():
-            prob = torch.sigmoid(self.model(x))[0, 0].contiguous().numpy()
-        if (h, w) != (size, size):
-            prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
-        return cast(np.ndarray, prob)
+            return np.zeros(frame.shape, np.float32)
+        return self._proba_batch(frame[None])[0]
 
     def predict(self, frame: np.ndarray) -> np.ndarray:
         """Binary liver mask, bool (H, W), of a uint8 (H, W) frame."""
         return self.predict_proba(frame) > self.threshold
+
+    def predict_many(self, frames: np.ndarray, *, batch_size: int = 8) -> np.ndarray:
+        """Binary liver masks, bool (N, H, W), of uint8 (N, H, W) frames, `batch_size` at a time.
+
+        The same masks as `predict` frame by frame (black frames give empty masks), for less
+        time per frame: the network runs on batches of the frames that are not black.
+
+        Raises:
+            SegModelError: for frames that are not uint8 (N, H, W) or a batch size below 1.
+        """
+        frames = np.asarray(frames)
+        if frames.dtype != np.uint8 or frames.ndim != 3 or min(frames.shape[1:]) < 8:
+            raise SegModelError(
+                f"frames must be a uint8 (N, H, W) stack of B-mode images; got {frames.dtype} "
+                f"{frames.shape}"
+            )
+        if batch_size < 1:
+            raise SegModelError(f"batch_size must be >= 1, got {batch_size}")
+        masks = np.zeros(frames.shape, bool)
+        lit = np.flatnonzero(frames.reshape(len(frames), -1).any(axis=1))
+        for start in range(0, len(lit), batch_size):
+            idx = lit[start : start + batch_size]
+            masks[idx] = self._proba_batch(frames[idx]) > self.threshold
+        return masks
+
+    def _proba_batch(self, frames: np.ndarray) -> np.ndarray:
+        # (b, H, W) uint8 → (b, H, W) float32 probabilities, resized to and from the input size.
+        _, h, w = frames.shape
+        size = int(self.meta.get("input_size", INPUT_SIZE))
+        imgs = (
+            frames
+            if (h, w) == (size, size)
+            else np.stack(
+                [cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames]
+            )
+        )
+        x = torch.from_numpy(np.ascontiguousarray(imgs)).to(torch.float32).div_(255.0)[:, None]
+        x = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            prob = torch.sigmoid(self.model(x))[:, 0].contiguous().numpy()
+        if (h, w) != (size, size):
+            prob = np.stack([cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) for p in prob])
+        return cast(np.ndarray, prob)
+
+
+def _check_frame(frame: np.ndarray) -> np.ndarray:
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim != 2 or min(frame.shape) < 8:
+        raise SegModelError(
+            f"a frame must be a uint8 (H, W) B-mode image; got {frame.dtype} {frame.shape}"
+        )
+    return frame

@@ -108,3 +108,23 @@ def test_bad_frames_are_rejected(tmp_path):
 def test_unknown_options_are_rejected():
     with pytest.raises(SegModelError, match="bad options"):
         build_model("unet", options={"width": 3})
+
+
+def test_predict_many_gives_the_masks_of_predict(tmp_path):
+    folder = save_model(build_model("uvmunet", seed=2), tmp_path / "m", arch="uvmunet", options={})
+    seg = Segmenter.load(folder, threads=2)
+    frames = synthetic_frames(5, rng=np.random.default_rng(3), empty_fraction=0.0).images
+    frames = np.concatenate([frames[:2], np.zeros_like(frames[:1]), frames[2:]])  # a black frame
+    masks = seg.predict_many(frames, batch_size=2)
+    assert masks.dtype == bool and masks.shape == frames.shape
+    assert not masks[2].any()
+    for frame, mask in zip(frames, masks, strict=True):
+        np.testing.assert_array_equal(mask, seg.predict(frame))
+    resized = np.stack([np.full((300, 200), v, np.uint8) for v in (0, 90, 160)])
+    np.testing.assert_array_equal(
+        seg.predict_many(resized), np.stack([seg.predict(f) for f in resized])
+    )
+    with pytest.raises(SegModelError, match=r"uint8 \(N, H, W\)"):
+        seg.predict_many(frames[0])
+    with pytest.raises(SegModelError, match="batch_size"):
+        seg.predict_many(frames, batch_size=0)

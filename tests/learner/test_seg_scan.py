@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from learner.errors import LearnerError
-from learner.seg.scan import selective_scan, selective_scan_ref
+from learner.seg.scan import _exp_array, selective_scan, selective_scan_ref
 
 
 def _inputs(b: int, d: int, L: int, n: int, *, seed: int, dt_shift: float = 0.0):
@@ -69,13 +70,37 @@ def test_scan_without_optional_terms_is_the_bare_recurrence():
         torch.testing.assert_close(y[0, :, t], h @ C[0, :, t], rtol=1e-5, atol=1e-6)
 
 
-def test_inference_path_matches_autograd_path():
-    inputs = _inputs(2, 4, 33, 16, seed=3)
-    args = [inputs[k] for k in ("u", "delta", "A", "B", "C", "D", "z")]
-    with torch.no_grad():
-        y0 = selective_scan(*args, delta_bias=inputs["delta_bias"], delta_softplus=True)
-    y1, _ = _run(selective_scan, inputs)
-    torch.testing.assert_close(y0, y1, rtol=0, atol=0)
+@pytest.mark.parametrize(
+    ("shape", "dt_shift", "optional"),
+    [((2, 4, 33, 16), 0.0, True), ((4, 12, 300, 16), -3.0, True), ((2, 5, 17, 8), 2.0, False)],
+)
+def test_fused_inference_path_matches_autograd_path_and_reference(shape, dt_shift, optional):
+    # Without autograd the fused kernel (exp, D u and the silu gate in the loop) runs instead.
+    inputs = _inputs(*shape, seed=3, dt_shift=dt_shift)
+    if not optional:
+        inputs = {k: v for k, v in inputs.items() if k not in ("D", "z")}
+    args = [inputs.get(k) for k in ("u", "delta", "A", "B", "C", "D", "z")]
+    kw = {"delta_bias": inputs["delta_bias"], "delta_softplus": True}
+    with torch.inference_mode():
+        y_fused = selective_scan(*args, **kw)
+        y_ref = selective_scan_ref(*args, **kw)
+    leaves = [a.clone().requires_grad_() if a is not None else None for a in args]
+    y_autograd = selective_scan(*leaves, **kw).detach()
+    scale = max(1.0, float(y_ref.abs().max()))
+    assert (y_fused - y_ref).abs().max() / scale < 1e-5
+    assert (y_fused - y_autograd).abs().max() / scale < 1e-5
+
+
+def test_vectorised_exp_is_float32_exact():
+    x = torch.linspace(-87.0, 88.0, 200_001).numpy()
+    out = np.empty_like(x)
+    _exp_array(x, out)
+    exact = np.exp(x.astype(np.float64))
+    # a few ulp: inlined into fastmath kernels, its range reduction may be reassociated
+    assert np.abs(out / exact - 1.0).max() < 5e-7
+    # outside the range it saturates: tiny stays tiny (not NaN), huge stays finite
+    _exp_array(np.array([-1e4, -100.0, 100.0, 1e4], np.float32), out[:4])
+    assert (out[:2] < 2e-38).all() and np.isfinite(out[2:4]).all() and (out[2:4] > 1e38).all()
 
 
 @pytest.mark.parametrize("fn", [selective_scan, selective_scan_ref])
