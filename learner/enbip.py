@@ -195,6 +195,7 @@ class EnBIP:
         phase_lookahead: float | None = None,
         ensemble_size: int | None = None,
         done_phase: float = 0.98,
+        phase_spread_floor: float = 0.0,
         method: StepMethod = "fast",
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
@@ -212,6 +213,10 @@ class EnBIP:
             phase_lookahead: Δφ of Eq. (13); None uses the ensemble-mean φ̇ of each step.
             ensemble_size: use a random subset of this many demos (default: all N).
             done_phase: the run is done once φ̄ reaches this (paper: 0.98).
+            phase_spread_floor: after each update the members' phases are spread out about
+                their mean to at least this standard deviation (ensemble inflation); 0, the
+                paper's filter, lets the spread collapse, after which the update can no longer
+                move the phase (see :class:`EnBIPRun`).
             method: ``"fast"`` or ``"reference"`` step implementation (same results).
         """
         return EnBIPRun(
@@ -226,6 +231,7 @@ class EnBIP:
             phase_lookahead=phase_lookahead,
             ensemble_size=ensemble_size,
             done_phase=done_phase,
+            phase_spread_floor=phase_spread_floor,
             method=method,
         )
 

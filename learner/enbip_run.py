@@ -77,6 +77,7 @@ class EnBIPRun:
         ensemble_size: int | None,
         done_phase: float,
         method: StepMethod,
+        phase_spread_floor: float = 0.0,
     ) -> None:
         D, B, N_all = model.n_dims, model.n_basis, model.n_demos
         fit = model._fit
@@ -95,6 +96,7 @@ class EnBIPRun:
             ("process_noise", process_noise),
             ("noise_scale", noise_scale),
             ("unobserved_noise", unobserved_noise),
+            ("phase_spread_floor", phase_spread_floor),
         ):
             if not math.isfinite(value) or (name != "phase_mean" and value < 0.0):
                 raise EnBIPError(f"{name} must be a finite number >= 0, got {value}")
@@ -120,6 +122,7 @@ class EnBIPRun:
         self._method: StepMethod = method
         self._lookahead = math.nan if phase_lookahead is None else float(phase_lookahead)
         self._done_phase = float(done_phase)
+        self._spread_floor = float(phase_spread_floor)
         self._n_steps = 0
         self.N, self.D, self.B, self.L = N, D, B, L
 
@@ -232,6 +235,8 @@ class EnBIPRun:
             ph, phd, prediction = self._step_reference(y_obs, Z)
         self._zi += 1
         self._n_steps += 1
+        if self._spread_floor > 0.0:
+            self._inflate_phase()
         return Estimate(
             phase=min(max(ph, 0.0), 1.0),
             phase_velocity=phd,
@@ -239,6 +244,28 @@ class EnBIPRun:
             done=ph >= self._done_phase,
             step=self._n_steps,
         )
+
+    def _inflate_phase(self) -> None:
+        """Spread the members' phases about their mean to at least the floor's std.
+
+        An ensemble Kalman filter corrects the phase through the ensemble's own spread: once
+        every member sits at the same phase (a pause in the demos, where the observations say
+        nothing about φ, is enough), the gain on φ is zero and later observations, however far
+        off, cannot move it. Multiplicative inflation is the usual EnKF remedy; it leaves the
+        mean, and so this step's estimate and prediction, unchanged.
+        """
+        phi = self._XT[:, 0]
+        mean = float(phi.mean())
+        std = float(phi.std())
+        if std >= self._spread_floor:
+            return
+        if std > 1e-12:
+            phi -= mean
+            phi *= self._spread_floor / std
+            phi += mean
+        else:  # all equal: spread evenly (deterministic) about the mean
+            phi += self._spread_floor * np.linspace(-1.0, 1.0, self.N) * math.sqrt(3.0)
+        np.abs(phi, out=phi)
 
     def _step_reference(self, y: FloatArray, Z: FloatArray) -> tuple[float, float, FloatArray]:
         """Eqs. (4)–(13) transcribed with an explicit Kalman gain (for tests)."""

@@ -28,9 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--e-c",
         type=float,
-        default=0.025,
-        help="S1 switching threshold of Eq. (1) (default 0.025); a large value starts S2 at the "
-        "first waypoint, to time S2 with a segmentation model that never meets Eq. (1)",
+        default=0.04,
+        help="S1 switching threshold of Eq. (1) (default 0.04, as `liverscan scan`); a large "
+        "value starts S2 at the first waypoint, to time S2 with a segmentation model that never "
+        "meets Eq. (1)",
     )
 
 

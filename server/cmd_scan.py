@@ -22,7 +22,7 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
         "--seg-model",
         default=None,
         help="segmentation model id or folder (default: the one the enBIP model was trained "
-        "with, else the newest)",
+        "with, else the newest); `truth` uses the simulator's ground-truth masks (an oracle)",
     )
     p.add_argument(
         "--strategy",

@@ -259,7 +259,8 @@ def _image_states(a: SessionArrays, segmenter: Any) -> np.ndarray:
     from learner.image_state import image_state
 
     assert a.ultrasound is not None
-    return np.stack([image_state(segmenter.predict(frame)) for frame in a.ultrasound])
+    masks = segmenter.predict_many(a.ultrasound)  # batched: the same masks, faster per frame
+    return np.stack([image_state(mask) for mask in masks])
 
 
 def demo_set(
@@ -289,7 +290,7 @@ def demo_set(
     if segmenter is not None:
         from learner.seg.infer import Segmenter
 
-        model = Segmenter.load(segmenter)
+        model = Segmenter.load(segmenter, threads=1)  # robust beside a busy core (studio jobs)
     problems: list[Problem] = []
     used: list[SessionArrays] = []
     xis, frames = [], []

@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--breathing", type=float, default=0.0, metavar="MM", help="amplitude")
     parser.add_argument("--breathing-period", type=float, default=4.0, metavar="S")
     parser.add_argument("--model", default="latest", help="enBIP model id (default: latest)")
+    parser.add_argument(
+        "--seg-model",
+        default=None,
+        help="segmentation model id (default: the enBIP model's); `truth` uses the "
+        "simulator's ground-truth masks (an oracle, to evaluate the policy alone)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="run j uses seed + j")
     parser.add_argument(
         "--no-fig11", action="store_true", help="skip the extra placement-B scan of Fig. 11"
@@ -152,6 +158,7 @@ def evaluate(
     breathing_mm: float = 0.0,
     breathing_period_s: float = 4.0,
     model: str = "latest",
+    seg_model: str | None = None,
     seed: int = 0,
     fig11: bool = True,
     out: Path | None = None,
@@ -182,6 +189,7 @@ def evaluate(
                 breathing_mm=breathing_mm,
                 breathing_period_s=breathing_period_s,
                 seed=seed + j,
+                seg_model=seg_model,
                 segmenter_factory=segmenter_factory,
                 keep_trace=True,
             )
@@ -203,6 +211,7 @@ def evaluate(
             breathing_mm=breathing_mm,
             breathing_period_s=breathing_period_s,
             seed=seed,
+            seg_model=seg_model,
             segmenter_factory=segmenter_factory,
             keep_trace=True,
         )
@@ -211,6 +220,9 @@ def evaluate(
     table = {s: summarise(r) for s, r in all_reports.items()}
     meta: dict[str, Any] = {
         "model": model_dir.name,
+        "seg_model": next(
+            (r.seg_model for reps in all_reports.values() for r in reps), seg_model or ""
+        ),
         "placement": placement,
         "breathing_mm": breathing_mm,
         "breathing_period_s": breathing_period_s,
@@ -259,6 +271,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             breathing_mm=args.breathing,
             breathing_period_s=args.breathing_period,
             model=args.model,
+            seg_model=args.seg_model,
             seed=args.seed,
             fig11=not args.no_fig11,
             out=args.out,

@@ -61,6 +61,21 @@ class ScanSetupError(ServerError):
     """A model, calibration or option the scan needs is missing or wrong."""
 
 
+class ScanInterrupted(ServerError):
+    """Raised by `run_scan`'s `on_tick` to end the scan at once, without retracting (the
+    studio's emergency stop); `run_scan` keeps the recording, finished with this outcome.
+
+    Args:
+        outcome: the reported outcome, e.g. `emergency_stop`.
+        message: why, in plain words.
+    """
+
+    def __init__(self, outcome: str, message: str) -> None:
+        super().__init__(message)
+        self.outcome = outcome
+        self.message = message
+
+
 # ---- models ----------------------------------------------------------------------------------
 
 
@@ -102,6 +117,18 @@ def load_scan_model(folder: Path) -> tuple[ScanModel, dict[str, Any]]:
     return model, meta
 
 
+TRUTH_MASKS = "truth"
+
+
+def truth_masks(rig: Any) -> Segment:
+    """The simulator's ground-truth liver mask of the current frame, in place of a network.
+
+    An oracle for evaluating the policy apart from segmentation (`--seg-model truth`); a real
+    probe has no such mask.
+    """
+    return lambda frame: rig.observe().liver_mask_truth
+
+
 def load_segmenter(data_root: Path, seg_model: str | None) -> tuple[Segment, str]:
     """`(segment, id)` for a segmentation model id/folder, or the newest one for None/latest.
 
@@ -118,7 +145,8 @@ def load_segmenter(data_root: Path, seg_model: str | None) -> tuple[Segment, str
             path = Path(seg_model)
             if not path.exists():
                 path = models / str(seg_model)
-        seg = Segmenter.load(path)
+        # one thread: two oversubscribe the cores beside the sim and UI threads (bench seg)
+        seg = Segmenter.load(path, threads=1)
     except SegModelError as exc:
         raise ScanSetupError(str(exc)) from None
     return seg.predict, path.name
@@ -290,6 +318,7 @@ def run_scan(
     should_stop: Callable[[], bool] | None = None,
     keep_trace: bool = False,
     rig: Any | None = None,
+    on_policy: Callable[[ScanPolicy], None] | None = None,
 ) -> ScanReport:
     """Run one full autonomous scan on a fresh `SimRig` and report it.
 
@@ -308,12 +337,15 @@ def run_scan(
         segmenter_factory: builds the segmentation function from the rig, instead of loading
             a stored model (tests use a stand-in; the commands never pass one).
         config: scan parameters (default: the paper's, with `strategy`).
-        on_tick: called with each observation and its report (the studio's live view).
+        on_tick: called with each observation and its report (the studio's live view); it
+            may raise `ScanInterrupted` to end the scan at once (the recording is kept).
         should_stop: polled every tick; True stops the scan (probe retracted, outcome
             `stopped`), e.g. the studio's Stop button.
         keep_trace: keep per-tick series in the report (for figures).
         rig: an existing `SimRig` to scan with (the studio's; it is not closed, and its
             placement, seed and breathing are used as they are); None builds a fresh one.
+        on_policy: called once with the policy before its first step (the studio reads the
+            planned S1 path and the enBIP prediction from it, read-only).
 
     Raises:
         ScanSetupError: a missing model; PlacementError for a bad placement.
@@ -338,6 +370,9 @@ def run_scan(
     scan_model, meta = load_scan_model(model_dir)
     segment: Segment | None = None
     seg_id = "custom"
+    if segmenter_factory is None and seg_model == TRUTH_MASKS:
+        segmenter_factory = truth_masks
+        seg_id = TRUTH_MASKS
     if segmenter_factory is None:
         segment, seg_id = load_segmenter(data_root, seg_model or meta.get("seg_model"))
     cfg = config or ScanConfig(strategy=strat, clear_view_position_m=CLEAR_VIEW_M)
@@ -363,6 +398,8 @@ def run_scan(
         cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
         _move_to_start(rig, rng)
         policy = ScanPolicy(rig, scan_model, segment, cal.T_base_camera, config=cfg, rng=rng)
+        if on_policy is not None:
+            on_policy(policy)
         if record:
             frame = rig.rgbd()
             pl = rig.phantom.placement
@@ -376,7 +413,7 @@ def run_scan(
                 phantom=rig.phantom.params(),
                 model_ids=(model_dir.name, seg_id),
                 seed=seed,
-                mask_source=MaskSource.SEGMENTATION,
+                mask_source=MaskSource.TRUTH if seg_id == TRUTH_MASKS else MaskSource.SEGMENTATION,
                 camera=CameraFrame(frame.rgb, frame.depth_m, frame.K, cal.T_base_camera),
                 drop_when_busy=False,
                 durable=False,
@@ -389,6 +426,7 @@ def run_scan(
         wall0 = time.perf_counter()
         landmarks_sent = False
         obs: Any = rig.observe()
+        interrupted: ScanInterrupted | None = None
         while True:
             if should_stop is not None and not policy.done and should_stop():
                 policy.request_stop()
@@ -424,25 +462,31 @@ def run_scan(
             if keep_trace:
                 _trace_tick(trace, policy, obs, report)
             if on_tick is not None:
-                on_tick(obs, report)
+                try:
+                    on_tick(obs, report)
+                except ScanInterrupted as stop:
+                    interrupted = stop
+                    break
             if policy.done:
                 break
             obs = rig.tick()
         wall = time.perf_counter() - wall0
         duration = float(obs.t_s - t_start)
-        result = policy.result
+        result = policy.result if interrupted is None else _interrupted_result(policy, obs)
         assert result is not None
+        outcome = result.outcome.value if interrupted is None else interrupted.outcome
+        message = result.message if interrupted is None else interrupted.message
         session = ""
         plane_mm, plane_deg = _plane_error(result, rig)
         success = bool(result.completed and plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
         if rec is not None:
             done = rec.finish(
                 outcome=SessionOutcome.GOOD if success else SessionOutcome.BAD,
-                notes=f"strategy {strat.value}; {result.outcome.value}: {result.message}",
+                notes=f"strategy {strat.value}; {outcome}: {message}",
             )
             session = str(done.path)
             rec = None
-        return _report(
+        report_out = _report(
             result,
             success=success,
             strategy=strat.value,
@@ -461,11 +505,29 @@ def run_scan(
             session=session,
             trace=trace if keep_trace else None,
         )
+        return replace(report_out, outcome=outcome, message=message)
     finally:
         if rec is not None:
             rec.abort()
         if own_rig:
             rig.close()
+
+
+def _interrupted_result(policy: ScanPolicy, obs: Any) -> ScanResult:
+    """The scan as far as it got when `on_tick` interrupted it (the arm stopped where it was)."""
+    im = policy.imitation
+    return ScanResult(
+        outcome=Outcome.STOPPED,  # the report and the session carry the interruption's outcome
+        message="interrupted",
+        ticks=policy.tick,
+        stage_switch_tick=policy.stage_switch_tick,
+        switch_waypoint=policy.switch_waypoint,
+        inference_steps=im.run.n_steps if im is not None else 0,
+        final_phase=im.run.phase if im is not None else math.nan,
+        T_base_probe_final=np.asarray(obs.T_base_probe, dtype=float).copy(),
+        enbip_step_s=tuple(im.step_s) if im is not None else (),
+        retracted=not bool(obs.in_contact),
+    )
 
 
 def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:
@@ -562,6 +624,7 @@ __all__ = [
     "PLANE_TOL_DEG",
     "PLANE_TOL_MM",
     "Outcome",
+    "ScanInterrupted",
     "ScanReport",
     "ScanSetupError",
     "ScanTrace",

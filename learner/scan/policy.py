@@ -60,7 +60,11 @@ class ScanConfig:
 
     Attributes:
         strategy: enBIP observation strategy A–D (Sec. 3.3.2).
-        e_c: switching threshold of Eq. (1) (paper: 0.025).
+        e_c: switching threshold of Eq. (1). The paper's 0.025 belongs to its own scaling of ξ;
+            with ours (`learner.image_state`) the probe pressed at F_d on the search path sees the
+            liver ≈ 0.02 away from the demos' first frames (c_y and θ, from the different tissue
+            compression), so 0.025 left no margin: measured minima along the path were
+            0.018–0.024 and some scans never switched. 0.04 is about two waypoints (2 mm) early.
         omega: diagonal of Ω (paper: identity).
         force_n: desired contact force F_d of the admittance controller (paper: 14 N).
         force_ceiling_n: protective stop above this contact force.
@@ -87,7 +91,13 @@ class ScanConfig:
             from the fit residuals of smooth demos and is far below the live sensor and
             segmentation noise; with it the update chases every deviation of the robot's own
             pose and the loop runs away. Scaled, the update corrects the phase gently.
-        lookahead_steps: Δφ of Eq. (13) in mean demo steps (the scan speed).
+        phase_spread_floor: the ensemble's phase spread is kept at least this (std), see
+            `EnBIP.start`: without it the phase of some scans froze at a pause in the demos
+            (φ̄ ≈ 0.2 while the probe went on to the end), 2–4 of 10 runs.
+        lookahead_steps: Δφ of Eq. (13) in mean demo steps (the scan speed). The probe reaches
+            a commanded pose a tick or two later, so with one step the observed pose always
+            lags the phase, the update slows φ̇ down and 2 of 10 scans ended with φ̄ < 0.98;
+            three steps keep φ̇ ≈ 1/T̄ (10 of 10 at A and B, 225 ± 22 steps).
         min_progress_steps: the commanded phase advances by at least this per tick.
         end_hold_ticks: S2 ends with END_REACHED when the commanded phase is 1 and the probe
             has held the final target for this many ticks while φ̄ < 0.98.
@@ -95,7 +105,7 @@ class ScanConfig:
     """
 
     strategy: Strategy = Strategy.A
-    e_c: float = 0.025
+    e_c: float = 0.04
     omega: tuple[float, ...] | None = None
     force_n: float = 14.0
     force_ceiling_n: float = 25.0
@@ -118,9 +128,10 @@ class ScanConfig:
     marker_attempts: int = 3
     clear_view_position_m: tuple[float, float, float] | None = None
     observation_noise_scale: float = 300.0
-    lookahead_steps: float = 1.0
+    phase_spread_floor: float = 0.03
+    lookahead_steps: float = 3.0
     min_progress_steps: float = 0.5
-    end_hold_ticks: int = 20
+    end_hold_ticks: int = 60
     enbip_options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -415,7 +426,11 @@ class ScanPolicy:
                 T_base_W=self.landmarks.T_base_W,
                 T_body_probe=self._T_body_probe,
                 rng=self.rng,
-                enbip_options={"noise_scale": cfg.observation_noise_scale, **cfg.enbip_options},
+                enbip_options={
+                    "noise_scale": cfg.observation_noise_scale,
+                    "phase_spread_floor": cfg.phase_spread_floor,
+                    **cfg.enbip_options,
+                },
                 lookahead=cfg.lookahead_steps,
                 min_progress=cfg.min_progress_steps,
             )

@@ -228,3 +228,27 @@ def test_bad_inputs_raise(model: EnBIP, tmp_path: Path) -> None:
     np.savez(other, **{**arrays, "header": np.array(old)})
     with pytest.raises(ModelFileError, match="version 0 is incompatible"):
         EnBIP.load(other)
+
+
+def test_phase_spread_floor_keeps_the_filter_able_to_correct_the_phase(
+    model: EnBIP, task: SyntheticTask
+) -> None:
+    y, phase = task.demo(np.random.default_rng(12), 300)
+    start = int(np.searchsorted(phase, 0.5))  # observations from φ = 0.5 on ...
+    errs = {}
+    for floor in (0.0, 0.03):
+        run = model.start(  # ... to an ensemble collapsed at φ = 0.2
+            rng=np.random.default_rng(1), phase_mean=0.2, phase_var=1e-12, phase_spread_floor=floor
+        )
+        est = [run.step(obs) for obs in y[start : start + 60]]
+        errs[floor] = abs(est[-1].phase - phase[start + 59])
+        if floor:
+            assert np.std(run.ensemble[0]) >= floor - 1e-9
+    assert errs[0.03] < 0.01 and errs[0.0] > 3 * errs[0.03]  # measured: 0.003 vs 0.022
+    # the inflation happens after the update: the first estimate is the paper filter's
+    a = model.start(rng=np.random.default_rng(2)).step(y[0])
+    b = model.start(rng=np.random.default_rng(2), phase_spread_floor=0.03).step(y[0])
+    assert a.phase == b.phase
+    np.testing.assert_array_equal(a.prediction, b.prediction)
+    with pytest.raises(EnBIPError):
+        model.start(phase_spread_floor=-1.0)

@@ -74,8 +74,9 @@ def test_full_scan_completes_switching_at_the_first_waypoint_meeting_eq1(model) 
     _assert_retracted(rig)
     s1 = [r for r in reports if r.stage is Stage.S1]
     switch = next(r for r in reports if r.message.startswith("Eq. (1) met"))
-    assert switch.xi_error <= 0.025
-    assert all(r.xi_error > 0.025 for r in s1 if r.tick < switch.tick)
+    e_c = ScanConfig().e_c
+    assert switch.xi_error <= e_c
+    assert all(r.xi_error > e_c for r in s1 if r.tick < switch.tick)
     assert switch.stage is Stage.S1 and switch is s1[-1]
     assert [r.waypoint for r in s1] == list(range(len(s1)))
     assert switch.waypoint == result.switch_waypoint == len(s1) - 1
