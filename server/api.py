@@ -80,6 +80,13 @@ class ScanRequest(_Body):
     strategy: Literal["A", "B", "C", "D"] = "A"
     breathing_mm: float = Field(default=0.0, ge=0.0, le=30.0, allow_inf_nan=False)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    seg_model: str = Field(
+        default="",
+        max_length=128,
+        pattern=r"^$|" + ID_PATTERN,
+        description="segmentation model id; '' = the enBIP model's (or the newest); "
+        "'truth' = the simulator's ground-truth masks",
+    )
 
 
 class Message(BaseModel):

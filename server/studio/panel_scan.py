@@ -5,17 +5,20 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 
-from server.studio.scans import ScanOptions
+from server.studio.scans import TRUTH_MASKS, ScanOptions
 
 if TYPE_CHECKING:
     from server.studio.panels import ClientPanels
 
 NEWEST = "newest"
+SEG_OF_MODEL = "the model's (or newest)"
+SEG_TRUTH = "ground truth (simulator)"
 STAGE_NAMES = {
     "detect": "S1 · detecting markers",
     "move_above": "S1 · moving above the path",
@@ -41,6 +44,9 @@ class ScanTab:
         self.placement = act(gui.add_dropdown("Placement", ("A", "B", "custom"), initial_value="A"))
         self.custom = act(gui.add_text("Custom x_m,y_m,yaw_deg", initial_value="-0.10,0.32,8"))
         self.strategy = act(gui.add_dropdown("Strategy", ("A", "B", "C", "D"), initial_value="A"))
+        self.seg = act(
+            gui.add_dropdown("Segmentation", (SEG_OF_MODEL, SEG_TRUTH), initial_value=SEG_OF_MODEL)
+        )
         self.breathing = act(
             gui.add_number("Breathing (mm)", initial_value=0.0, min=0.0, max=30.0, step=0.5)
         )
@@ -79,11 +85,13 @@ class ScanTab:
                 self.custom.value if self.placement.value == "custom" else self.placement.value
             )
             model = "" if self.model.value == NEWEST else self.model.value
+            seg = {SEG_OF_MODEL: "", SEG_TRUTH: TRUTH_MASKS}.get(self.seg.value, self.seg.value)
             opts = ScanOptions(
                 model=model,
                 placement=placement,
                 strategy=self.strategy.value,
                 breathing_mm=float(self.breathing.value),
+                seg_model=seg,
             )
             rec = self.studio.start_scan(self.p.cid, opts)
             self.p.client.add_notification("Scan started", rec["id"], auto_close_seconds=3.0)
@@ -94,14 +102,19 @@ class ScanTab:
             self.studio.stop_scan(self.p.cid)
 
     def refresh_models(self) -> None:
-        """Reload the model list."""
+        """Reload the model lists (enBIP models; segmentation models)."""
         try:
-            ids = [m["id"] for m in self.studio.list_models() if m["kind"] == "enbip"]
+            models = self.studio.list_models()
         except Exception:
-            ids = []
+            models = []
+        ids = [m["id"] for m in models if m["kind"] == "enbip"]
         current = self.model.value
         self.model.options = (NEWEST, *ids)
         self.model.value = current if current in (NEWEST, *ids) else NEWEST
+        segs = (SEG_OF_MODEL, SEG_TRUTH, *(m["id"] for m in models if m["kind"] == "seg"))
+        current = self.seg.value
+        self.seg.options = segs
+        self.seg.value = current if current in segs else SEG_OF_MODEL
 
     def update(self, snap: Any, *, plots: bool) -> None:
         """Stage, plots and outcome (UI thread)."""
@@ -150,10 +163,11 @@ class ScanTab:
         report = rec.get("report") or {}
         body = json.dumps(report, indent=1)[:3000]
         url = f"{self.p.ui.api_url}/api/scans/{scan_id}"
+        session = PurePath(str(report.get("session") or "")).name.removesuffix(".mcap")
+        replay = f"replay it from the Library (session {session})" if session else "not recorded"
         self.result_md.content = (
             f"**Outcome:** {rec.get('outcome')} — {rec.get('message', '')}  \n"
-            f"[scan report JSON]({url}) · replay it from the Library "
-            f"(session {report.get('session_id', scan_id)})\n\n```json\n{body}\n```"
+            f"[scan report JSON]({url}) · {replay}\n\n```json\n{body}\n```"
         )
         self.p.library.refresh()
 

@@ -1,13 +1,16 @@
 """Autonomous scans in the studio: one at a time, stepped tick by tick on the sim thread.
 
 The scan itself (S1 then S2, Algorithm 1) is `server.scan_runner`; this module wraps it as a
-`TickController`, keeps the live status and the plot history, and stores each scan's report
-under `<data>/scans/<id>.json` (the same keys as `liverscan scan --json`).
+`TickController`, keeps the live status, the plot history and the plan the scene draws (S1
+search path, enBIP's predicted future path), and stores each scan's report under
+`<data>/scans/<id>.json` (the same keys as `liverscan scan --json`). An emergency stop ends the
+scan at once, without retracting, and keeps its recording with outcome `emergency_stop`.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import secrets
 import threading
@@ -22,10 +25,19 @@ import numpy as np
 
 from server.studio.errors import BadRequest, Conflict, NotFound, Unavailable
 from server.studio.ids import check_id
-from server.studio.simloop import SimLoop
+from server.studio.plan import ScanPlan, read_plan
+from server.studio.simloop import ExclusiveAborted, SimLoop
+
+log = logging.getLogger(__name__)
 
 STRATEGIES = ("A", "B", "C", "D")
 HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
+ESTOP_MESSAGE = "emergency stop: the arm stopped where it was"
+SHUTDOWN = ("interrupted", "the studio shut down during the scan")
+TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.scan_runner.TRUTH_MASKS)
+PLAN_EVERY_TICKS = 4  # the scene's S1 path and enBIP prediction refresh at 5 Hz
+PLAN_POINTS = 25  # points along the predicted future path
+PLAN_MEMBERS = 8  # ensemble members drawn as the prediction's spread
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,8 @@ class ScanOptions:
         strategy: observation strategy A–D (Sec. 3.3.2).
         breathing_mm: respiratory motion amplitude of the organs.
         seed: seed of the rig and the policy.
+        seg_model: segmentation model id ('' = the one the enBIP model was trained with, else
+            the newest; `truth` = the simulator's ground-truth masks, no network).
     """
 
     model: str = ""
@@ -45,11 +59,14 @@ class ScanOptions:
     strategy: str = "A"
     breathing_mm: float = 0.0
     seed: int = 0
+    seg_model: str = ""
 
     def validated(self) -> ScanOptions:
         """Self, or raise BadRequest naming the bad option."""
         if self.model:
             check_id(self.model, what="model id")
+        if self.seg_model and self.seg_model != TRUTH_MASKS:
+            check_id(self.seg_model, what="segmentation model id")
         if self.strategy.upper() not in STRATEGIES:
             raise BadRequest(f"strategy must be one of {', '.join(STRATEGIES)}")
         if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
@@ -63,11 +80,12 @@ class ScanOptions:
         except ValueError as exc:
             raise BadRequest(str(exc)) from None
         return ScanOptions(
-            self.model,
-            self.placement,
-            self.strategy.upper(),
-            float(self.breathing_mm),
-            int(self.seed),
+            model=self.model,
+            placement=self.placement,
+            strategy=self.strategy.upper(),
+            breathing_mm=float(self.breathing_mm),
+            seed=int(self.seed),
+            seg_model=self.seg_model,
         )
 
 
@@ -114,7 +132,10 @@ class ScanManager:
         self.trail: deque[tuple[str, np.ndarray]] = deque(maxlen=4000)  # (stage, (3,) command)
         self.current: dict[str, Any] | None = None
         self.last: dict[str, Any] = {}
+        self.plan = ScanPlan()  # replaced whole (sim thread), read by the UI thread
+        self.policy: Any = None  # the running scan's policy (read it on the sim thread only)
         self._stop_requested = False
+        self._estop = False
         self._lock = threading.Lock()
         self._on_end: list[Callable[[dict[str, Any]], None]] = []
 
@@ -160,7 +181,10 @@ class ScanManager:
             self.history.clear()
             self.trail.clear()
             self.last = {}
+            self.plan = ScanPlan(version=self.plan.version + 1)
+            self.policy = None
             self._stop_requested = False
+            self._estop = False
             self.current = record
 
             def scan(rig: Any, hook: Callable[[Any, dict[str, Any]], None]) -> Any:
@@ -184,11 +208,21 @@ class ScanManager:
                     command = getattr(report, "command", None)
                     if command is not None:
                         self.trail.append((status["stage"], np.asarray(command)[:3, 3].copy()))
+                    tick = int(getattr(report, "tick", 0))
+                    if self.policy is not None and tick % PLAN_EVERY_TICKS == 0:
+                        self._read_plan()
                     live = dict(status)
                     mask = getattr(report, "mask", None)
                     if mask is not None:
                         live["mask"] = mask
-                    hook(obs, live)
+                    try:
+                        hook(obs, live)
+                    except ExclusiveAborted:  # end now, keep the recording (run_scan)
+                        why = ("emergency_stop", ESTOP_MESSAGE) if self._estop else SHUTDOWN
+                        raise scan_runner.ScanInterrupted(*why) from None
+
+                def on_policy(policy: Any) -> None:
+                    self.policy = policy
 
                 return scan_runner.run_scan(
                     self.data_root,
@@ -200,11 +234,22 @@ class ScanManager:
                     rig=rig,
                     on_tick=on_tick,
                     should_stop=lambda: self._stop_requested,
+                    seg_model=opts.seg_model or None,
+                    on_policy=on_policy,
                 )
 
             future = self.loop.run_exclusive("scan", scan)
             future.add_done_callback(self._scan_done)
             return dict(record)
+
+    def _read_plan(self) -> None:
+        """Refresh the scene's view of the plan (sim thread, at 5 Hz)."""
+        try:
+            self.plan = read_plan(
+                self.policy, self.plan, n_points=PLAN_POINTS, n_members=PLAN_MEMBERS
+            )
+        except Exception:  # the drawing is display only: it must never stop the scan
+            log.exception("reading the scan plan failed")
 
     def stop(self) -> dict[str, Any]:
         """Ask the running scan to stop (it retracts, then ends with outcome `stopped`)."""
@@ -214,22 +259,22 @@ class ScanManager:
         return self.status()
 
     def emergency_stop(self) -> None:
-        """Abort the scan at its next tick without retracting (sim thread)."""
+        """Abort the scan at its next tick without retracting (sim thread); its recording is
+        kept, with outcome `emergency_stop`."""
         if self.running:
+            self._estop = True
             self.loop.abort_exclusive()
 
     def _scan_done(self, future: Any) -> None:
-        from server.studio.simloop import ExclusiveAborted
+        from server.scan_runner import ScanInterrupted
 
+        self.policy = None
         try:
             report = future.result()
             result = report.to_json() if hasattr(report, "to_json") else dict(report)
-        except ExclusiveAborted:
-            result = {
-                "outcome": "emergency_stop",
-                "message": "emergency stop: the arm stopped where it was; the recording "
-                "was discarded",
-            }
+        except (ExclusiveAborted, ScanInterrupted) as exc:  # stopped before run_scan recorded
+            outcome = getattr(exc, "outcome", "emergency_stop" if self._estop else "interrupted")
+            result = {"outcome": outcome, "message": str(exc)}
         except Exception as exc:  # a setup failure (no segmenter, calibration): say so
             result = {"outcome": "error", "message": f"{type(exc).__name__}: {exc}"}
         self._finish(result)

@@ -20,6 +20,10 @@ import viser.transforms as vtf
 from server.studio.us_view import FanGeometry, fan_geometry, fan_rgba
 
 SKIN_RGB = (232, 190, 160)
+SEARCH_RGB = (0, 150, 170)  # S1 search path and waypoints
+PREDICTED_RGB = (200, 40, 160)  # enBIP predicted future probe path
+MEMBER_RGB = (235, 170, 220)  # its ensemble members: pale, reads as a translucent band
+SPREAD_SPHERES = 6  # spheres of radius sigma along the predicted path
 BED_RGB = (70, 90, 110)
 FORCE_N_PER_M = 100.0  # force arrow length scale: 10 N -> 0.1 m
 
@@ -109,12 +113,14 @@ class StudioScene:
         )
         self._phantom_nodes: list[Any] = []
         self._path_nodes: dict[str, Any] = {}
+        self.plan_nodes: dict[str, Any] = {}  # S1 search path, enBIP prediction (see set_plan)
+        self._plan_waypoints: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
 
     # ---- static geometry -------------------------------------------------------------------
     def set_phantom(self, rig: Any) -> None:
         """(Re)draw the phantom, its markers, frame W and the camera for the rig's placement."""
-        for node in self._phantom_nodes:
+        for node in reversed(self._phantom_nodes):  # children before their parents
             node.remove()
         self._phantom_nodes = []
         phantom = getattr(rig, "phantom", None)
@@ -238,6 +244,88 @@ class StudioScene:
                 point_size=float(np.mean(spread_m)) * 2 + 1e-3,
                 point_shape="circle",
             )
+
+    def set_plan(self, plan: Any) -> None:
+        """Draw a `server.studio.plan.ScanPlan`: the S1 search path (polyline + waypoint dots)
+        and enBIP's predicted future probe path (line), its ensemble members (pale lines) and
+        spheres of radius σ along it. Parts the plan does not have are hidden."""
+        scene = self.server.scene
+        nodes = self.plan_nodes
+        waypoints = plan.waypoints_m
+        if waypoints is None or len(waypoints) < 2:
+            for key in ("s1_search", "s1_waypoints"):
+                if key in nodes:
+                    nodes[key].visible = False
+            self._plan_waypoints = None
+        elif self._plan_waypoints is None or not np.array_equal(waypoints, self._plan_waypoints):
+            pts = np.asarray(waypoints, dtype=float)
+            for key in ("s1_search", "s1_waypoints"):
+                old = nodes.pop(key, None)
+                if old is not None:
+                    old.remove()
+            nodes["s1_search"] = scene.add_line_segments(
+                "/plan/s1_search", _segments(pts), SEARCH_RGB, thickness=0.002
+            )
+            nodes["s1_waypoints"] = scene.add_point_cloud(
+                "/plan/s1_waypoints",
+                pts,
+                SEARCH_RGB,
+                point_size=0.004,
+                point_shape="circle",
+                precision="float32",
+            )
+            self._plan_waypoints = np.array(waypoints, dtype=float)
+        future = plan.future
+        keys = ["enbip_mean", "enbip_members"] + [
+            f"enbip_spread_{i}" for i in range(SPREAD_SPHERES)
+        ]
+        if future is None:
+            for key in keys:
+                if key in nodes:
+                    nodes[key].visible = False
+            return
+        members = np.asarray(future.members_m, dtype=float)  # (M, K, 3)
+        member_segs = np.concatenate([_segments(m) for m in members], axis=0)
+        mean_segs = _segments(np.asarray(future.mean_m, dtype=float))
+        # the number of members and points is fixed for a scan: update the handles in place
+        if "enbip_mean" in nodes and nodes["enbip_members"].points.shape == member_segs.shape:
+            nodes["enbip_mean"].points = mean_segs
+            nodes["enbip_members"].points = member_segs
+        else:
+            for key in ("enbip_mean", "enbip_members"):
+                old = nodes.pop(key, None)
+                if old is not None:
+                    old.remove()
+            nodes["enbip_mean"] = scene.add_line_segments(
+                "/plan/enbip_mean", mean_segs, PREDICTED_RGB, thickness=0.003
+            )
+            nodes["enbip_members"] = scene.add_line_segments(
+                "/plan/enbip_members", member_segs, MEMBER_RGB, thickness=0.001
+            )
+        nodes["enbip_mean"].visible = True
+        nodes["enbip_members"].visible = True
+        at = np.linspace(0, len(future.mean_m) - 1, SPREAD_SPHERES).round().astype(int)
+        for i, k in enumerate(at):
+            key = f"enbip_spread_{i}"
+            if key not in nodes:
+                nodes[key] = scene.add_icosphere(
+                    f"/plan/enbip_spread/{i}",
+                    radius=1.0,
+                    color=PREDICTED_RGB,
+                    subdivisions=2,
+                    opacity=0.18,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
+            node = nodes[key]
+            node.position = np.asarray(future.mean_m[k], dtype=float)
+            node.scale = max(float(future.std_m[k]), 1e-4)
+            node.visible = True
+
+
+def _segments(points: np.ndarray) -> np.ndarray:
+    """(N, 3) polyline -> (N-1, 2, 3) line segments."""
+    return np.stack([points[:-1], points[1:]], axis=1)
 
 
 def _rz(angle: float) -> np.ndarray:

@@ -84,6 +84,7 @@ class StudioUI:
         self.frames_sent = 0
         self.train_job_id = ""
         self._trail_drawn = 0
+        self.plan_drawn = -1
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         studio.access.on_change(self._control_changed)
@@ -189,8 +190,15 @@ class StudioUI:
         self.frames_sent += 1
 
     def _draw_paths(self, snap: Any) -> None:
-        """The scan's commanded probe path: S1 (search, blue) and S2 (enBIP, orange), redrawn
-        about once a second while a scan runs and kept after it ends."""
+        """The scan's plan (S1 search path and waypoints, enBIP's predicted future path and its
+        spread) whenever the sim thread has read a new one (at most 5 Hz), and the commanded
+        probe path: S1 (blue) and S2 (orange), redrawn about once a second while a scan runs.
+        Both stay after the scan ends."""
+        plan = self.studio.scans.plan
+        if plan.version != self.plan_drawn:
+            self.plan_drawn = plan.version
+            with self.server.atomic():
+                self.scene.set_plan(plan)
         trail = list(self.studio.scans.trail)
         if len(trail) == self._trail_drawn or (snap.controller == "scan" and snap.tick % 20):
             return

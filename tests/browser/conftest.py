@@ -36,6 +36,33 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     rs.stop()
 
 
+@pytest.fixture(scope="module")
+def scan_ready(running: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """A real enBIP model and hand-eye calibration in the running studio's data folder.
+
+    Three scripted demos imaged by the ultrasound simulator (`tests/server/_scan_setup.py`)
+    are recorded and trained on in a separate folder, so the studio's Library keeps only the
+    sessions the tests record; the calibration runs on the studio's own rig (sim thread).
+    """
+    import shutil
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "server"))
+    from _scan_setup import record_fast_demos
+
+    from server.cli import main
+    from server.scan_runner import enbip_dirs, load_or_calibrate
+
+    demos = tmp_path_factory.mktemp("scan-demos")
+    record_fast_demos(demos, count=3)
+    assert main(["train", "enbip", "--data", str(demos), "--seg-model", "recorded"]) == 0
+    (model,) = enbip_dirs(demos)
+    data = running.studio.data_root
+    shutil.copytree(model, data / "models" / model.name)
+    running.studio.loop.call(lambda rig: load_or_calibrate(data, rig), timeout_s=180)
+    return model.name
+
+
 @pytest.fixture
 def open_page(chromium: Any, running: Any) -> Iterator[Callable[[], Any]]:
     """Open the studio in a fresh browser context (a new, empty profile each time)."""

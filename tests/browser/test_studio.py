@@ -5,8 +5,9 @@ stop stops the arm. Each test saves screenshots of the panels it used."""
 from __future__ import annotations
 
 import math
+import re
 import time
-from types import SimpleNamespace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -181,57 +182,52 @@ def test_emergency_stop_stops_the_arm(open_page: Any, running: Any) -> None:
     _shot(page, "emergency_stop")
 
 
-def scripted_run_scan(
-    data_root: Any, *, rig: Any, on_tick: Any, should_stop: Any, **options: Any
-) -> dict[str, Any]:
-    """Stands in for `server.scan_runner.run_scan` (which needs trained models): walks S1 then
-    S2 with a rising phase on the studio's rig, so the test checks the studio's live view."""
-    obs = rig.observe()
-    for k in range(200):
-        if should_stop():
-            return {"outcome": "stopped", "message": "scripted"}
-        s1 = k < 60
-        on_tick(
-            obs,
-            SimpleNamespace(
-                stage="s1" if s1 else "s2",
-                waypoint=k // 10 if s1 else -1,
-                phase=math.nan if s1 else (k - 60) / 140,
-                phase_velocity=math.nan if s1 else 1 / 140,
-                xi_error=0.2 * math.exp(-k / 20) if s1 else math.nan,
-                message="",
-                mask=None,
-                command=obs.T_base_probe,
-            ),
-        )
-        obs = rig.tick()
-    return {"outcome": "completed", "message": "scripted", "session": ""}
-
-
-def test_a_scan_shows_its_stage_and_live_plots(
-    open_page: Any, running: Any, monkeypatch: pytest.MonkeyPatch
+def test_a_real_scan_shows_its_stage_plots_and_report(
+    open_page: Any, running: Any, scan_ready: str
 ) -> None:
-    import server.scan_runner as scan_runner
-
-    monkeypatch.setattr(scan_runner, "run_scan", scripted_run_scan)
-    monkeypatch.setattr(scan_runner, "resolve_enbip", lambda *a, **k: "scripted-model")
+    """`run_scan` itself (S1 then S2 with the enBIP model of `scan_ready`), started from the
+    Scan panel with the simulator's ground-truth masks (no segmentation network is trained)."""
     studio = running.studio
     page = open_page()
     if studio.access.holder is None:
         studio.take_control(page.client_id)
     page.get_by_role("tab", name="Scan").click(force=True)
+    page.get_by_label("Segmentation").first.click(force=True)
+    page.get_by_role("option", name="ground truth (simulator)").click(force=True)
+    panels = running.ui.panels[page.client_id]
+    _wait(lambda: panels.scan.seg.value == "ground truth (simulator)", what="the mask choice")
     page.get_by_role("button", name="Start scan").click(force=True)
-    page.get_by_text("S1 · initial positioning").wait_for(timeout=15_000)
+    _wait(lambda: studio.scans.running, what="the scan to start")
+    assert studio.scans.current["options"]["seg_model"] == "truth"
+    page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
     assert studio.mode == "scan"
     plot = page.locator(".uplot", has_text="Phase and phase velocity")
-    page.wait_for_timeout(1000)
+    page.get_by_text("S1 · initial positioning").first.wait_for(timeout=30_000)
     before = plot.screenshot()
     _shot(page, "scan_s1")
-    page.get_by_text("S2 · imitation (enBIP)").wait_for(timeout=20_000)
-    page.wait_for_timeout(1500)
+    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=30_000)
+    page.wait_for_timeout(2000)
     after = plot.screenshot()
     assert before != after  # the phase plot moved on
+    assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None
+    client = running.ui.server.get_clients()[page.client_id]
+    probe = studio.latest().obs.T_base_probe[:3, 3]
+    client.camera.position = probe + np.array([0.12, -0.22, 0.16])  # close: paths and fan
+    client.camera.look_at = probe
+    page.wait_for_timeout(1500)
     _shot(page, "scan_s2")
-    page.get_by_text("finished — completed").wait_for(timeout=20_000)
-    assert studio.scans.status()["outcome"] == "completed"
+    page.get_by_text(re.compile(r"finished — ")).first.wait_for(timeout=90_000)
+    status = studio.scans.status()
+    record = studio.scans.get(status["id"])
+    report = record["report"]
+    assert report["model"] == scan_ready and report["seg_model"] == "truth"
+    assert report["stage_switch_tick"] > 0 and report["inference_steps"] > 0  # S1 then S2
+    page.get_by_text(f"Outcome: {record['outcome']}").first.wait_for(timeout=10_000)
+    page.get_by_text('"stage_switch_tick"').first.wait_for(timeout=10_000)  # the JSON report
+    session = Path(record["session"])
+    assert session.is_file() and session.parent == studio.data_root / "sessions"
+    page.get_by_text(f"replay it from the Library (session {session.stem})").first.wait_for(
+        timeout=10_000
+    )
+    assert session.stem in {s["id"] for s in studio.list_sessions()}
     _shot(page, "scan_done")

@@ -230,6 +230,16 @@ def _scripted_run_scan(
     return {"outcome": "completed"}
 
 
+def test_scan_options_name_their_bad_option() -> None:
+    from server.studio import BadRequest, ScanOptions
+
+    assert ScanOptions(seg_model="truth", strategy="c").validated().strategy == "C"
+    with pytest.raises(BadRequest, match="segmentation model id"):
+        ScanOptions(seg_model="../models").validated()
+    with pytest.raises(BadRequest, match="strategy"):
+        ScanOptions(strategy="E").validated()
+
+
 def test_scan_life_cycle_stop_and_emergency_stop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
