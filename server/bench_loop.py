@@ -26,6 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strategy", default="A", help="observation strategy (default A)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--seg-threads",
+        type=int,
+        default=1,
+        help="torch threads of the segmentation network (default 1, as scans use)",
+    )
+    parser.add_argument(
         "--e-c",
         type=float,
         default=0.04,
@@ -52,7 +58,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     try:
         folder = resolve_enbip(args.data, args.model)
         model, meta = load_scan_model(folder)
-        segment, seg_id = load_segmenter(args.data, args.seg_model or meta.get("seg_model"))
+        segment, seg_id = load_segmenter(
+            args.data, args.seg_model or meta.get("seg_model"), threads=args.seg_threads
+        )
     except ServerError as exc:
         raise CliError(str(exc)) from None
     timings: dict[str, list[float]] = {k: [] for k in ("tick", "rig", "seg", "policy")}

@@ -129,8 +129,13 @@ def truth_masks(rig: Any) -> Segment:
     return lambda frame: rig.observe().liver_mask_truth
 
 
-def load_segmenter(data_root: Path, seg_model: str | None) -> tuple[Segment, str]:
+def load_segmenter(
+    data_root: Path, seg_model: str | None, *, threads: int = 1
+) -> tuple[Segment, str]:
     """`(segment, id)` for a segmentation model id/folder, or the newest one for None/latest.
+
+    `threads` are torch's: one by default, since two oversubscribe the cores beside the sim and
+    UI threads of the studio (see `liverscan bench seg`); a headless scan may use two.
 
     Raises:
         ScanSetupError: no model to load.
@@ -145,8 +150,7 @@ def load_segmenter(data_root: Path, seg_model: str | None) -> tuple[Segment, str
             path = Path(seg_model)
             if not path.exists():
                 path = models / str(seg_model)
-        # one thread: two oversubscribe the cores beside the sim and UI threads (bench seg)
-        seg = Segmenter.load(path, threads=1)
+        seg = Segmenter.load(path, threads=threads)
     except SegModelError as exc:
         raise ScanSetupError(str(exc)) from None
     return seg.predict, path.name
@@ -319,6 +323,7 @@ def run_scan(
     keep_trace: bool = False,
     rig: Any | None = None,
     on_policy: Callable[[ScanPolicy], None] | None = None,
+    seg_threads: int = 1,
 ) -> ScanReport:
     """Run one full autonomous scan on a fresh `SimRig` and report it.
 
@@ -346,6 +351,7 @@ def run_scan(
             placement, seed and breathing are used as they are); None builds a fresh one.
         on_policy: called once with the policy before its first step (the studio reads the
             planned S1 path and the enBIP prediction from it, read-only).
+        seg_threads: torch threads of the segmentation network (see `load_segmenter`).
 
     Raises:
         ScanSetupError: a missing model; PlacementError for a bad placement.
@@ -374,7 +380,9 @@ def run_scan(
         segmenter_factory = truth_masks
         seg_id = TRUTH_MASKS
     if segmenter_factory is None:
-        segment, seg_id = load_segmenter(data_root, seg_model or meta.get("seg_model"))
+        segment, seg_id = load_segmenter(
+            data_root, seg_model or meta.get("seg_model"), threads=seg_threads
+        )
     cfg = config or ScanConfig(strategy=strat, clear_view_position_m=CLEAR_VIEW_M)
     if cfg.strategy is not strat:
         cfg = replace(cfg, strategy=strat)
