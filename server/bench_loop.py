@@ -55,6 +55,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.ticks < 10:
         raise CliError(f"--ticks must be at least 10, got {args.ticks}")
+    if args.seg_threads < 1:
+        raise CliError(f"--seg-threads must be at least 1, got {args.seg_threads}")
     try:
         folder = resolve_enbip(args.data, args.model)
         model, meta = load_scan_model(folder)

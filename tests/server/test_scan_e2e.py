@@ -124,3 +124,11 @@ def test_repeatability_matches_eqs_21_to_23() -> None:
     e_p, e_q = repeatability(p, q)
     assert e_p == pytest.approx(np.sqrt(2 * 0.001**2 / 1))
     assert e_q == pytest.approx(np.sqrt(2 * 0.005**2))  # ϑ = 2‖Log‖ = 0.005 each side
+
+
+def test_bench_loop_explains_a_missing_segmentation_model_and_bad_threads(data, capsys) -> None:
+    assert main(["bench", "loop", "--data", str(data), "--ticks", "10", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "segmentation" in err.lower() and "train" in err.lower()
+    assert main(["bench", "loop", "--data", str(data), "--seg-threads", "0", "--json"]) == 2
+    assert "threads" in capsys.readouterr().err
