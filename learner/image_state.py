@@ -22,7 +22,8 @@ semi-axes a ≥ b they are a²/4 and b²/4, so l and b are the full axis lengths
 
 With this scaling the paper's switching test ``‖ξ_t - ξ_r‖_Ω ≤ e_c = 0.025`` with ``Ω = I``
 (Eq. 1) means "near": a centroid shift of 2.5 % of the image width, an area change of 2.5 % of the
-image, or a 4.5° rotation each use up the whole budget on their own.
+image, or a 4.5° rotation each use up the whole budget on their own. (The scan uses e_c = 0.04:
+see `learner.scan.policy.ScanConfig.e_c` for why.)
 
 The angle is made continuous where the principal axis is ill defined: θ is multiplied by a
 smooth gate of the anisotropy ``e = (λ₁ - λ₂)/(λ₁ + λ₂)`` that is 0 for a round blob, rises to 1 at

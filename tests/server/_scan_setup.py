@@ -1,15 +1,14 @@
 """Fast set-up for the scan tests: scripted demos imaged by the ultrasound simulator directly
-(no arm physics), stored as demo sessions through the real recorder, and a stand-in segmenter.
+(no arm physics), stored as demo sessions through the real recorder.
 
-Recording 50 demos through the arm takes minutes; the tests need a handful in seconds. The
-segmenter stand-in returns the simulator's ground-truth mask: it replaces a trained network in
-tests only (the commands always load a trained one).
+Recording 50 demos through the arm takes minutes; the tests need a handful in seconds. Scans in
+the tests use `seg_model="truth"` (`server.scan_runner.truth_masks`, the simulator's mask) in
+place of a trained network, as `liverscan scan --seg-model truth` does.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -61,8 +60,3 @@ def record_fast_demos(data_root: Path, *, count: int = 8, placement: str = "A") 
             )
         paths.append(rec.finish(outcome=Outcome.GOOD).path)
     return paths
-
-
-def truth_segmenter(rig: Any) -> Any:
-    """Stand-in for a trained network: the simulator's ground-truth mask of the current frame."""
-    return lambda frame: rig.observe().liver_mask_truth
