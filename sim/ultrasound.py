@@ -16,6 +16,10 @@ depth samples, then one scan conversion with maps precomputed once:
    compensation, log compression;
 4. scan conversion (`cv2.remap`) to a 256 × 256 image.
 
+The ground-truth liver mask is what an annotator outlines: the liver the image shows (within
+`VISIBLE_DB` of normal liver brightness, so not the liver hidden in a rib or gas shadow or on
+an uncoupled line), with the vessels it encloses (a liver region, as in the paper's Fig. 5).
+
 Image convention: row 0 is the face centre (the skin), rows increase with depth along z_P;
 columns increase with +x_P (the array direction); square pixels of `UltrasoundSim.mm_per_px`,
 the fan apex lies `radius_m` above row 0 on the centre column. Pixels outside the fan are 0.
@@ -87,6 +91,9 @@ TISSUE_ACOUSTICS: dict[Tissue, TissueAcoustics] = {
 _SPECULAR_GAIN = 30.0  # amplitude of a unit-reflectance interface, relative to liver = 1
 _CAPSULE_ECHO = 3.0  # extra specular amplitude of the liver capsule
 VISIBLE_DB = 20.0  # the ground-truth mask: liver shown within this of its normal brightness
+# vessel lumens and walls: inside the liver they belong to the organ an annotator outlines
+_INTRAHEPATIC = np.zeros(16, dtype=bool)
+_INTRAHEPATIC[[Tissue.VESSEL, Tissue.FASCIA]] = True
 _VISIBLE_AMPLITUDE = float(10 ** (-VISIBLE_DB / 20))
 
 
@@ -97,12 +104,27 @@ def _lut(attr: str) -> np.ndarray:
     return lut
 
 
+def _fill_enclosed(region: np.ndarray, fillable: np.ndarray) -> np.ndarray:
+    """`region` (L, S) plus each hole in it (a 4-connected component of the rest that does
+    not reach the grid's border) made of `fillable` cells only."""
+    if not fillable.any():
+        return region
+    n, comp = cv2.connectedComponents((~region).view(np.uint8), connectivity=4)
+    if n <= 1:
+        return region
+    grid = comp
+    fill = np.bincount(grid[~fillable], minlength=n) == 0  # no cell that may not be filled
+    fill[grid[0]] = fill[grid[-1]] = fill[grid[:, 0]] = fill[grid[:, -1]] = False
+    fill[0] = False  # label 0: the region itself
+    return region | fill[grid]
+
+
 @dataclass(frozen=True)
 class UltrasoundFrame:
     """One B-mode frame and its ground truth."""
 
     image: np.ndarray  # (256, 256) uint8, 0 outside the fan and where not coupled
-    liver_mask: np.ndarray  # (256, 256) bool, liver tissue in the imaged (coupled) fan
+    liver_mask: np.ndarray  # (256, 256) bool, the visible liver (with its vessels) in the fan
     coupled_fraction: float  # fraction of beam lines with acoustic contact, in [0, 1]
     coupling: np.ndarray = field(repr=False)  # (n_lines,) per-line coupling in [0, 1]
     polar: np.ndarray = field(repr=False)  # (n_lines, n_samples) uint8 before scan conversion
@@ -267,8 +289,9 @@ class UltrasoundSim:
         """Base-frame tissue point shown at each pixel (nearest polar sample) and the fan mask.
 
         Returns:
-            points (H, W, 3) and inside (H, W) bool; the liver mask of `frame` is exactly
-            `labels_at_base(points) == LIVER` on coupled fan pixels.
+            points (H, W, 3) and inside (H, W) bool; the liver mask of `frame` is the part of
+            `labels_at_base(points) == LIVER` on coupled fan pixels that the image shows, plus
+            the vessels it encloses.
         """
         _, _, pts = self.coupling_and_points(T_base_probe)
         n = self.config.image_px
@@ -306,15 +329,19 @@ class UltrasoundSim:
         return lab16, pair, np.exp(-cum)
 
     def _scan_mask(self, lab16: np.ndarray, coupling: np.ndarray, trans: np.ndarray) -> np.ndarray:
-        """The visible liver: liver samples displayed within `VISIBLE_DB` of normal liver.
+        """The visible liver: the liver displayed within `VISIBLE_DB` of normal liver brightness.
 
         Liver hidden in a rib or gas shadow, or on a line too weakly coupled to show anything,
-        is not in the mask: an annotator marks the liver that the image shows.
+        is not in the mask: an annotator marks the liver that the image shows. Vessels (lumen
+        and wall) enclosed by that liver are in it, as in a sonographer's outline of the organ
+        (the paper's annotated masks, Fig. 5): the mask is the liver region, not its
+        parenchyma; the gallbladder, or a shadow, enclosed by liver stays out.
         """
         n_px = self.config.image_px
         level = (self._echo[Tissue.LIVER] * trans) * self._tgc[None, :]
         level *= (coupling**2).astype(np.float32)[:, None]
-        liver_polar = (lab16 == Tissue.LIVER) & (level >= _VISIBLE_AMPLITUDE)
+        shown = level >= _VISIBLE_AMPLITUDE
+        liver_polar = _fill_enclosed((lab16 == Tissue.LIVER) & shown, _INTRAHEPATIC[lab16] & shown)
         return liver_polar.reshape(-1)[self._nearest].reshape(n_px, n_px) & self._inside
 
     def liver_mask(self, T_base_probe: np.ndarray, *, t_s: float = 0.0) -> np.ndarray:

@@ -10,7 +10,7 @@ import pytest
 from sim.anatomy import Tissue
 from sim.errors import SimError
 from sim.phantom import Phantom
-from sim.ultrasound import UltrasoundSim
+from sim.ultrasound import UltrasoundSim, _fill_enclosed
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +68,47 @@ def test_mask_equals_labels_sampled_at_the_same_pixels(phantom: Phantom, us: Ult
         T[:3, 3] += rng.uniform(-0.01, 0.01, 3) * [1, 1, 0.2]
         f = us.frame(T)
         pts, inside = us.pixel_points_base(T)
-        truth = (phantom.labels_at_base(pts) == Tissue.LIVER) & inside
-        # the mask is the liver at those pixels; here nothing shadows it, so (almost) all of it
-        assert not (f.liver_mask & ~truth).any()
+        labels = phantom.labels_at_base(pts)
+        truth = (labels == Tissue.LIVER) & inside
+        # the mask is the liver at those pixels plus the vessels inside it; here nothing
+        # shadows it, so (almost) all of it
+        extra = f.liver_mask & ~truth
+        assert set(np.unique(labels[extra]).tolist()) <= {Tissue.VESSEL, Tissue.FASCIA}
+        assert extra.sum() < 0.1 * truth.sum()
         assert f.liver_mask.sum() >= 0.9 * truth.sum() > 1000
         assert np.array_equal(us.liver_mask(T), f.liver_mask)  # the mask-only fast path agrees
+
+
+def test_mask_holds_the_vessels_inside_the_liver(phantom: Phantom, us: UltrasoundSim) -> None:
+    T = phantom.standard_plane_base()
+    f = us.frame(T)
+    pts, inside = us.pixel_points_base(T)
+    labels = phantom.labels_at_base(pts)
+    vessel = inside & (labels == Tissue.VESSEL)
+    held = vessel & f.liver_mask
+    assert held.sum() > 20  # the lumens of the left lobe's vessels belong to the liver region
+    # they are the dark lumens the image shows inside the liver; the gallbladder stays out
+    assert f.image[held].mean() < 0.8 * f.image[f.liver_mask & (labels == Tissue.LIVER)].mean()
+    assert not (f.liver_mask & (labels == Tissue.GALLBLADDER)).any()
+
+
+def test_fill_enclosed_fills_only_holes_of_fillable_cells() -> None:
+    region = np.zeros((9, 12), bool)
+    region[1:8, 1:11] = True
+    region[3:5, 2:4] = False  # a hole of vessel: filled
+    region[3:5, 6:8] = False  # a hole with one cell of something else: kept
+    region[0:3, 9] = False  # a notch open to the border: kept, even if vessel
+    fillable = np.zeros_like(region)
+    fillable[3:5, 2:4] = fillable[3:5, 6:8] = fillable[0:3, 9] = True
+    fillable[4, 7] = False
+    out = _fill_enclosed(region, fillable)
+    assert out[3:5, 2:4].all()
+    assert not out[3:5, 6:8].any()
+    assert not out[0:3, 9].any()
+    assert np.array_equal(out & ~region, np.pad(np.ones((2, 2), bool), ((3, 4), (2, 8))))
+    assert np.array_equal(
+        _fill_enclosed(np.ones((4, 4), bool), fillable[:4, :4]), np.ones((4, 4), bool)
+    )
 
 
 def test_mask_leaves_out_liver_hidden_in_a_rib_shadow(phantom: Phantom, us: UltrasoundSim) -> None:
@@ -80,11 +116,13 @@ def test_mask_leaves_out_liver_hidden_in_a_rib_shadow(phantom: Phantom, us: Ultr
     T = phantom.probe_on_skin_base(0.15, -0.115, R)  # a rib crosses the fan
     f = us.frame(T)
     pts, inside = us.pixel_points_base(T)
-    truth = (phantom.labels_at_base(pts) == Tissue.LIVER) & inside
+    labels = phantom.labels_at_base(pts)
+    truth = (labels == Tissue.LIVER) & inside
     hidden = truth & ~f.liver_mask
-    assert not (f.liver_mask & ~truth).any()
+    assert set(np.unique(labels[f.liver_mask & ~truth]).tolist()) <= {Tissue.VESSEL, Tissue.FASCIA}
     assert hidden.sum() > 0.2 * truth.sum()  # a good part of this liver lies in the shadow
-    assert f.image[hidden].mean() < 10 < 30 < f.image[f.liver_mask].mean()
+    shown = f.liver_mask & truth
+    assert f.image[hidden].mean() < 10 < 30 < f.image[shown].mean()
     assert np.array_equal(us.liver_mask(T), f.liver_mask)
 
 
