@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import numpy as np
 
 from learner.errors import LearnerError
 from learner.seg.data import AugmentConfig, SegData, load_dataset
-from learner.seg.infer import save_model
+from learner.seg.infer import load_model, save_model
 from learner.seg.train import EpochLog, TrainConfig, fit
 from server.cli import CliError
 
@@ -34,6 +35,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_training_arguments(p)
     p.add_argument(
         "--name", default=None, help="model folder name (default seg-<arch>-<UTC timestamp>)"
+    )
+    p.add_argument(
+        "--init",
+        metavar="MODEL",
+        default=None,
+        help="start from the weights of this model (a name under <data>/models/ or a folder) "
+        "instead of a fresh initialisation: fine-tune it on the dataset, e.g. after the "
+        "dataset changed; it must be of the same --arch (and --unet-base)",
     )
     p.add_argument(
         "--resume",
@@ -116,9 +125,30 @@ def print_epoch(log: EpochLog) -> None:
     )
 
 
+def load_init(args: argparse.Namespace, config: TrainConfig) -> dict[str, Any] | None:
+    """The weights named by `--init`, checked against the architecture being trained."""
+    if args.init is None:
+        return None
+    given = Path(args.init)
+    path = given if given.exists() else args.data / "models" / args.init
+    try:
+        model, meta = load_model(path)
+    except LearnerError as exc:
+        raise CliError(f"--init: {exc}") from exc
+    if meta.get("arch") != config.arch or dict(meta.get("options") or {}) != dict(config.options):
+        raise CliError(
+            f"--init: {path.name} is {meta.get('arch')} {meta.get('options') or {}}, not "
+            f"{config.arch} {dict(config.options)}; pick --arch (and --unet-base) to match"
+        )
+    return dict(model.state_dict())
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     data = load_frames(args)
     config = config_from_args(args, args.arch)
+    if args.init is not None:
+        config = replace(config, init=Path(args.init).name)
+    init_state = load_init(args, config)
     order = np.random.default_rng([args.seed, 7]).permutation(len(data))
     n_val = max(1, len(data) // 10)
     val, train = data.subset(np.sort(order[:n_val])), data.subset(np.sort(order[n_val:]))
@@ -130,7 +160,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     print(f"training {args.arch} on {len(train)} frames, validating on {len(val)}", file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        result = fit(train, val, config=config, progress=print_epoch, state_path=state)
+        result = fit(
+            train, val, config=config, progress=print_epoch, state_path=state, init_state=init_state
+        )
     except LearnerError as exc:
         raise CliError(str(exc)) from exc
     minutes = (time.perf_counter() - t0) / 60.0

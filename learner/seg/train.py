@@ -45,6 +45,8 @@ class TrainConfig:
         seed: Seed of initialisation, shuffling and augmentation.
         augment: Augmentation, or None for none.
         threads: torch intra-op threads.
+        init: Name of the model whose weights the run starts from (fine-tuning), or None for
+            the seeded initialisation; `fit` takes the weights themselves as `init_state`.
     """
 
     arch: Arch = "uvmunet"
@@ -57,6 +59,7 @@ class TrainConfig:
     seed: int = 0
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
     threads: int = 2
+    init: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -146,6 +149,7 @@ def fit(
     config: TrainConfig,
     progress: Callable[[EpochLog], None] | None = None,
     state_path: Path | None = None,
+    init_state: Mapping[str, torch.Tensor] | None = None,
 ) -> TrainResult:
     """Train a network, keeping the weights of the best validation Dice.
 
@@ -156,6 +160,8 @@ def fit(
         progress: Called after every epoch.
         state_path: If given, the full training state is saved there after every epoch and a
             run finding a state file of the same config resumes from it.
+        init_state: Weights to start from instead of the seeded initialisation (a model of
+            the same architecture and options, named by `config.init`).
 
     Raises:
         LearnerError: for empty data, bad sizes or a state file of another config.
@@ -166,8 +172,17 @@ def fit(
         raise LearnerError(f"frame size {train.images.shape[1:]} must be a multiple of 32")
     if config.epochs < 1 or config.batch_size < 1:
         raise LearnerError("epochs and batch_size must be >= 1")
+    if (init_state is None) != (config.init is None):
+        raise LearnerError("config.init names the model init_state holds: give both or neither")
     torch.set_num_threads(config.threads)
     model = build_model(config.arch, seed=config.seed, options=config.options)
+    if init_state is not None:
+        try:
+            model.load_state_dict(init_state, strict=True)
+        except RuntimeError as exc:
+            raise LearnerError(
+                f"the weights of {config.init} do not fit {config.arch} {dict(config.options)}"
+            ) from exc
     model = channels_last(model)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs, eta_min=1e-5)

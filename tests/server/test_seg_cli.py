@@ -6,9 +6,10 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from learner.seg.data import load_dataset
-from learner.seg.infer import Segmenter, latest_model
+from learner.seg.infer import Segmenter, build_model, latest_model, load_model
 from server.cli import main
 
 METRICS = ("miou", "dice", "acc", "spe", "sen")
@@ -73,6 +74,35 @@ def test_train_then_segment_with_the_model(data_root, capsys):
     assert meta["dataset"]["frames"] == 24 and meta["train"]["epochs"] == 1
     frame = load_dataset(data_root / "datasets" / "seg" / "default").images[0]
     assert Segmenter.load(folder, threads=2).predict(frame).shape == (256, 256)
+
+
+@pytest.mark.slow
+def test_train_seg_init_starts_from_the_given_model(data_root, capsys):
+    def train(*extra: str) -> int:
+        base = ["train", "seg", "--data", str(data_root), "--arch", "unet", "--unet-base", "4"]
+        return main([*base, "--epochs", "1", "--json", *extra])
+
+    assert train("--name", "seg-unet-first") == 0
+    capsys.readouterr()
+    # a learning rate of 1e-9: the fine-tuned weights are the first model's, not a fresh init
+    assert (
+        train("--init", "seg-unet-first", "--lr", "1e-9", "--seed", "5", "--name", "seg-unet-ft")
+        == 0
+    )
+    first, _ = load_model(data_root / "models" / "seg-unet-first")
+    tuned, meta = load_model(data_root / "models" / "seg-unet-ft")
+    fresh = build_model("unet", seed=5, options={"base": 4})
+    a, b, c = first.state_dict(), tuned.state_dict(), fresh.state_dict()
+    weights = [k for k, v in a.items() if v.is_floating_point() and v.numel() > 16]
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in weights)
+    assert not all(torch.allclose(c[k], b[k], atol=1e-3) for k in weights)
+    assert meta["train"]["init"] == "seg-unet-first"
+    capsys.readouterr()
+    # the wrong architecture or a missing model: a message saying what to do, exit 2
+    assert main(["train", "seg", "--data", str(data_root), "--init", "seg-unet-first"]) == 2
+    assert "pick --arch" in capsys.readouterr().err
+    assert train("--init", "seg-none") == 2
+    assert "no segmentation model" in capsys.readouterr().err
 
 
 @pytest.mark.slow
