@@ -5,7 +5,8 @@ seeded) into training and early-stopping validation frames. Reports mIoU, Dice, 
 as mean ± std over the folds, and segmentation latency per 256×256 frame (median ± std over
 many batch-size-1 calls of `Segmenter.predict`). Writes `table2.md`, `table2.json` and
 `fig5.png` (frame, ground truth, both predictions; like the paper's Fig. 5) under
-`<data>/reports/seg-table2-<version>/`.
+`<data>/reports/seg-table2-<version>/`. With `--models` the same table is made for trained
+models on a dataset they were not trained on, without training.
 """
 
 from __future__ import annotations
@@ -19,9 +20,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from torch import nn
 
+from learner.errors import LearnerError
 from learner.seg.data import SegData
-from learner.seg.infer import Segmenter, param_count
+from learner.seg.infer import Segmenter, load_model, param_count
+from learner.seg.metrics import confusion, metrics_from_confusion
 from learner.seg.train import TrainResult, evaluate, fit, predict_masks, split_indices
 from server.bench_seg import time_segmenter
 from server.cli import CliError
@@ -62,6 +67,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=100,
         help="batch-size-1 calls timed per network (default 100)",
     )
+    p.add_argument(
+        "--models",
+        metavar="ID[,ID]",
+        default=None,
+        help="evaluate these trained models (names under <data>/models/ or folders, one per "
+        "network) instead of training: every frame of --dataset is a test frame, in --folds "
+        "parts for the mean ± std; use a dataset the models were not trained on (e.g. "
+        "`liverscan seg-dataset --seed 11 --name heldout`)",
+    )
     add_training_arguments(p)
 
 
@@ -101,8 +115,14 @@ def _markdown(result: dict[str, Any], archs: list[str], meta: dict[str, Any]) ->
     lines = [
         f"# Table 2 on simulated frames: {meta['folds']}-fold cross-validation",
         "",
-        f"{meta['frames']} frames from `{meta['dataset']}`; {meta['epochs']} epochs at most per "
-        f"fold; latency = batch-size-1 `Segmenter.predict` on this CPU with "
+        f"{meta['frames']} frames from `{meta['dataset']}`; "
+        + (
+            f"trained models {', '.join(f'`{m}`' for m in meta['models'])}, not retrained: "
+            "each fold's frames are a test set; "
+            if meta.get("models")
+            else f"{meta['epochs']} epochs at most per fold; "
+        )
+        + f"latency = batch-size-1 `Segmenter.predict` on this CPU with "
         f"{meta['threads']} threads (median ± std). Command: `{meta['command']}`.",
         "",
         "| Network | mIoU | Dice | Acc | Spe | Sen | Latency (ms) | Params |",
@@ -125,6 +145,8 @@ def _markdown(result: dict[str, Any], archs: list[str], meta: dict[str, Any]) ->
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.models is not None:
+        return _run_models(args)
     archs = [a.strip() for a in args.archs.split(",") if a.strip()]
     bad = [a for a in archs if a not in ("uvmunet", "unet")]
     if bad or not archs:
@@ -154,18 +176,74 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 file=sys.stderr,
                 flush=True,
             )
+    nets = {a: last[a].model for a in archs}
+    return _report(args, data, test, per_fold, nets, t_start, {"epochs": args.epochs})
+
+
+def _run_models(args: argparse.Namespace) -> dict[str, Any]:
+    """The table for trained models on a dataset: nothing is trained, every frame is tested."""
+    nets: dict[str, nn.Module] = {}
+    names: list[str] = []
+    for ident in (m.strip() for m in args.models.split(",")):
+        if not ident:
+            continue
+        given = Path(ident)
+        path = given if given.exists() else args.data / "models" / ident
+        try:
+            model, meta = load_model(path)
+        except LearnerError as exc:
+            raise CliError(f"--models: {exc}") from exc
+        arch = str(meta.get("arch"))
+        if arch in nets:
+            raise CliError(f"--models: two {arch} models; give one per network")
+        nets[arch] = model
+        names.append(path.name)
+    if not nets:
+        raise CliError("--models: name at least one trained model")
+    data = load_frames(args)
+    if not 2 <= args.folds <= len(data) // 2:
+        raise CliError(f"--folds must be in [2, {len(data) // 2}] for {len(data)} frames")
+    torch.set_num_threads(args.threads)
+    t_start = time.perf_counter()
+    folds = split_indices(len(data), folds=args.folds, seed=args.seed)
+    per_fold: dict[str, list[dict[str, float]]] = {}
+    for arch, model in nets.items():
+        pred = predict_masks(model, data.images)
+        per_fold[arch] = [
+            metrics_from_confusion(confusion(pred[idx], data.masks[idx])).as_dict() for idx in folds
+        ]
+        dice = _summary([f["dice"] for f in per_fold[arch]])
+        print(
+            f"{arch}: Dice {dice['mean']:.4f} ± {dice['std']:.4f} on {len(data)} frames",
+            file=sys.stderr,
+            flush=True,
+        )
+    return _report(args, data, data, per_fold, nets, t_start, {"models": names})
+
+
+def _report(
+    args: argparse.Namespace,
+    data: SegData,
+    test: SegData,
+    per_fold: dict[str, list[dict[str, float]]],
+    nets: dict[str, nn.Module],
+    t_start: float,
+    how: dict[str, Any],
+) -> dict[str, Any]:
+    """Latency, `table2.json`, `table2.md` and `fig5.png` of per-fold metrics of networks."""
+    archs = list(nets)
     frames = test.images[:8] if len(test) >= 1 else data.images[:8]
     result: dict[str, Any] = {}
     for arch in archs:
         entry: dict[str, Any] = {m: _summary([f[m] for f in per_fold[arch]]) for m in METRICS}
-        seg = Segmenter(last[arch].model, {"arch": arch, "input_size": 256})
+        seg = Segmenter(nets[arch], {"arch": arch, "input_size": 256})
         samples_ms = np.asarray(time_segmenter(seg, frames, args.latency_runs)) * 1e3
         entry.update(
             {
                 "latency_ms_median": float(np.median(samples_ms)),
                 "latency_ms_std": float(samples_ms.std()),
                 "latency_ms_p95": float(np.percentile(samples_ms, 95)),
-                "params": param_count(last[arch].model),
+                "params": param_count(nets[arch]),
                 "folds": per_fold[arch],
             }
         )
@@ -177,7 +255,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "folds": args.folds,
         "frames": len(data),
         "dataset": str(args.dataset),
-        "epochs": args.epochs,
+        **how,
         "threads": args.threads,
         "seed": args.seed,
         "minutes": round((time.perf_counter() - t_start) / 60.0, 2),
@@ -187,7 +265,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         json.dumps({**result, "meta": meta, "paper": PAPER}, indent=2)
     )
     (folder / "table2.md").write_text(_markdown(result, archs, meta))
-    preds = {a: predict_masks(last[a].model, test.images) for a in archs}
+    preds = {a: predict_masks(nets[a], test.images) for a in archs}
     has = np.flatnonzero(test.masks.any(axis=(1, 2)))
     if len(has) == 0:
         has = np.arange(len(test))

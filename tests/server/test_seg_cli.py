@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import torch
 
 from learner.seg.data import load_dataset
 from learner.seg.infer import Segmenter, build_model, latest_model, load_model
+from learner.seg.train import evaluate, split_indices
 from server.cli import main
 
 METRICS = ("miou", "dice", "acc", "spe", "sen")
@@ -155,6 +157,39 @@ def test_evaluate_seg_writes_table_and_figure(data_root, capsys):
     folder = next(report.glob("seg-table2-*"))
     assert {"table2.md", "table2.json", "fig5.png"} <= {p.name for p in folder.iterdir()}
     assert "| uvmunet |" in (folder / "table2.md").read_text()
+
+
+@pytest.mark.slow
+def test_evaluate_seg_models_tests_trained_models_without_training(data_root, capsys):
+    base = ["--data", str(data_root), "--epochs", "1", "--json"]
+    assert (
+        main(["train", "seg", *base, "--arch", "unet", "--unet-base", "4", "--name", "seg-unet-ev"])
+        == 0
+    )
+    capsys.readouterr()
+    models = sorted(p.name for p in (data_root / "models").iterdir())
+    args = ["evaluate", "seg", "--data", str(data_root), "--folds", "3", "--latency-runs", "3"]
+    assert main([*args, "--models", "seg-unet-ev", "--json"]) == 0
+    out = _json(capsys)
+    assert set(out) >= {"unet", "report"} and "uvmunet" not in out
+    assert sorted(p.name for p in (data_root / "models").iterdir()) == models  # nothing trained
+    table = json.loads((Path(out["report"]) / "table2.json").read_text())
+    assert table["meta"]["models"] == ["seg-unet-ev"]
+    # each fold's figures are the model's metrics on that fold's frames, through `evaluate`
+    model, _ = load_model(data_root / "models" / "seg-unet-ev")
+    data = load_dataset(data_root / "datasets" / "seg" / "default")
+    for idx, fold in zip(
+        split_indices(len(data), folds=3, seed=0), table["unet"]["folds"], strict=True
+    ):
+        assert fold["dice"] == pytest.approx(evaluate(model, data.subset(idx)).dice, abs=1e-9)
+    dice = [f["dice"] for f in table["unet"]["folds"]]
+    assert out["unet"]["dice"]["mean"] == pytest.approx(np.mean(dice))
+    assert "not retrained" in (Path(out["report"]) / "table2.md").read_text()
+    assert (Path(out["report"]) / "fig5.png").is_file()
+    assert main([*args, "--models", "seg-unet-ev,seg-unet-ev"]) == 2
+    assert "one per network" in capsys.readouterr().err
+    assert main([*args, "--models", "seg-missing"]) == 2
+    assert "no segmentation model" in capsys.readouterr().err
 
 
 def test_user_errors_exit_2_with_a_message(tmp_path, capsys):
