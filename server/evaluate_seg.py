@@ -23,14 +23,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.errors import LearnerError
 from learner.seg.data import SegData
-from learner.seg.infer import Segmenter, load_model, param_count
+from learner.seg.infer import Segmenter, param_count
 from learner.seg.metrics import confusion, metrics_from_confusion
 from learner.seg.train import TrainResult, evaluate, fit, predict_masks, split_indices
 from server.bench_seg import time_segmenter
 from server.cli import CliError
-from server.train_seg import add_training_arguments, config_from_args, load_frames
+from server.train_seg import (
+    add_training_arguments,
+    config_from_args,
+    load_frames,
+    load_named_model,
+)
 
 METRICS = ("miou", "dice", "acc", "spe", "sen")
 LABELS = {"miou": "mIoU", "dice": "Dice", "acc": "Acc", "spe": "Spe", "sen": "Sen"}
@@ -187,12 +191,7 @@ def _run_models(args: argparse.Namespace) -> dict[str, Any]:
     for ident in (m.strip() for m in args.models.split(",")):
         if not ident:
             continue
-        given = Path(ident)
-        path = given if given.exists() else args.data / "models" / ident
-        try:
-            model, meta = load_model(path)
-        except LearnerError as exc:
-            raise CliError(f"--models: {exc}") from exc
+        path, model, meta = load_named_model(args.data, ident, "--models")
         arch = str(meta.get("arch"))
         if arch in nets:
             raise CliError(f"--models: two {arch} models; give one per network")

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from torch import nn
 
 from learner.errors import LearnerError
 from learner.seg.data import AugmentConfig, SegData, load_dataset
@@ -125,16 +126,28 @@ def print_epoch(log: EpochLog) -> None:
     )
 
 
+def load_named_model(
+    data_root: Path, ident: str, option: str
+) -> tuple[Path, nn.Module, dict[str, Any]]:
+    """`(folder, network, metadata)` of a model named under `<data>/models/` or by its folder.
+
+    Raises:
+        CliError: missing, corrupt or mismatched checkpoint (the message starts with `option`).
+    """
+    given = Path(ident)
+    path = given if given.exists() else data_root / "models" / ident
+    try:
+        model, meta = load_model(path)
+    except LearnerError as exc:
+        raise CliError(f"{option}: {exc}") from exc
+    return path, model, meta
+
+
 def load_init(args: argparse.Namespace, config: TrainConfig) -> dict[str, Any] | None:
     """The weights named by `--init`, checked against the architecture being trained."""
     if args.init is None:
         return None
-    given = Path(args.init)
-    path = given if given.exists() else args.data / "models" / args.init
-    try:
-        model, meta = load_model(path)
-    except LearnerError as exc:
-        raise CliError(f"--init: {exc}") from exc
+    path, model, meta = load_named_model(args.data, args.init, "--init")
     if meta.get("arch") != config.arch or dict(meta.get("options") or {}) != dict(config.options):
         raise CliError(
             f"--init: {path.name} is {meta.get('arch')} {meta.get('options') or {}}, not "
