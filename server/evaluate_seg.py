@@ -148,6 +148,14 @@ def _markdown(result: dict[str, Any], archs: list[str], meta: dict[str, Any]) ->
     return "\n".join(lines) + "\n"
 
 
+def _frames_and_folds(args: argparse.Namespace) -> tuple[SegData, list[np.ndarray]]:
+    """The dataset's frames and their seeded `--folds` index sets."""
+    data = load_frames(args)
+    if not 2 <= args.folds <= len(data) // 2:
+        raise CliError(f"--folds must be in [2, {len(data) // 2}] for {len(data)} frames")
+    return data, split_indices(len(data), folds=args.folds, seed=args.seed)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.models is not None:
         return _run_models(args)
@@ -155,10 +163,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     bad = [a for a in archs if a not in ("uvmunet", "unet")]
     if bad or not archs:
         raise CliError(f"--archs: unknown network(s) {bad}; use uvmunet and/or unet")
-    data = load_frames(args)
-    if not 2 <= args.folds <= len(data) // 2:
-        raise CliError(f"--folds must be in [2, {len(data) // 2}] for {len(data)} frames")
-    folds = split_indices(len(data), folds=args.folds, seed=args.seed)
+    data, folds = _frames_and_folds(args)
     t_start = time.perf_counter()
     per_fold: dict[str, list[dict[str, float]]] = {a: [] for a in archs}
     last: dict[str, TrainResult] = {}
@@ -199,12 +204,9 @@ def _run_models(args: argparse.Namespace) -> dict[str, Any]:
         names.append(path.name)
     if not nets:
         raise CliError("--models: name at least one trained model")
-    data = load_frames(args)
-    if not 2 <= args.folds <= len(data) // 2:
-        raise CliError(f"--folds must be in [2, {len(data) // 2}] for {len(data)} frames")
+    data, folds = _frames_and_folds(args)
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
-    folds = split_indices(len(data), folds=args.folds, seed=args.seed)
     per_fold: dict[str, list[dict[str, float]]] = {}
     for arch, model in nets.items():
         pred = predict_masks(model, data.images)
