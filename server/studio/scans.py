@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import secrets
 import threading
 from collections import deque
@@ -317,17 +318,26 @@ class ScanManager:
         rec = self.current
         if rec is None:
             return
-        rec["outcome"] = str(result.get("outcome", "stopped"))
-        rec["message"] = str(result.get("message", ""))
-        rec["report"] = _plain(result)
-        rec["session"] = str(result.get("session", ""))
-        rec["finished_at"] = datetime.now(UTC).isoformat(timespec="seconds")
-        rec["state"] = "finished"
+        done = {
+            **rec,
+            "outcome": str(result.get("outcome", "stopped")),
+            "message": str(result.get("message", "")),
+            "report": _plain(result),
+            "session": str(result.get("session", "")),
+            "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+            "state": "finished",
+        }
+        # the record is on disk (whole: written aside, then renamed) before the scan reads as
+        # finished, so whoever sees `running` turn false finds it in `list()`
+        path = self.folder / f"{rec['id']}.json"
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            (self.folder / f"{rec['id']}.json").write_text(json.dumps(rec, indent=1))
+            part = path.with_suffix(".json.part")
+            part.write_text(json.dumps(done, indent=1))
+            os.replace(part, path)
         except OSError:
-            pass
+            log.exception("could not store the scan record %s", path)
+        rec.update(done)
         for fn in list(self._on_end):
             try:
                 fn(dict(rec))
