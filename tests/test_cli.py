@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -30,7 +31,7 @@ def test_every_subcommand_takes_data_and_help() -> None:
         options = {s for a in parser._actions for s in a.option_strings}
         assert "--data" in options, f"liverscan {' '.join(path)} lacks --data"
         assert "--help" in options, f"liverscan {' '.join(path)} lacks --help"
-        assert parser.description or parser.format_help(), path
+        assert parser.description, f"liverscan {' '.join(path)} has no description"
 
 
 def test_help_runs_as_a_console_script() -> None:
@@ -53,11 +54,27 @@ def test_unknown_subcommand_is_a_usage_error(capsys: pytest.CaptureFixture[str])
 
 
 def test_import_contracts_hold() -> None:
-    """sim and learner never import each other or server (pyproject [tool.importlinter])."""
+    """Every import-linter contract of pyproject.toml is kept: sim and learner never import
+    each other or server, and server's layers import downwards only."""
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"][
+        "contracts"
+    ]
+    assert any(c["type"] == "layers" for c in contracts)
     exe = Path(sys.executable).with_name("lint-imports")
     out = subprocess.run([str(exe)], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "Contracts: 2 kept, 0 broken" in out.stdout
+    for contract in contracts:
+        assert f"{contract['name']} KEPT" in out.stdout, contract["name"]
+    assert f"Contracts: {len(contracts)} kept, 0 broken" in out.stdout
+
+
+def test_server_is_packages_not_prefixed_modules() -> None:
+    """server/ holds its parts as subpackages; no cmd_/bench_/train_/evaluate_ modules on top."""
+    top = sorted(p.name for p in (ROOT / "server").glob("*.py"))
+    prefixed = [n for n in top if n.startswith(("cmd_", "bench_", "train_", "evaluate_"))]
+    assert prefixed == []
+    for pkg in ("cli", "sessions", "pipelines", "studio"):
+        assert (ROOT / "server" / pkg / "__init__.py").is_file(), pkg
 
 
 @pytest.mark.parametrize(

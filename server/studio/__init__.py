@@ -1,5 +1,5 @@
 """The browser studio: one state, one run loop (the only thread touching the rig), the viser
-scene and panels, and background jobs. `server.api` serves the same state over REST."""
+scene and panels, and background jobs. `server.studio.api` serves the same state over REST."""
 
 from server.studio.errors import (
     BadRequest,

@@ -1,29 +1,25 @@
-"""Errors the studio raises; each maps to one HTTP status in `server.api`."""
+"""The studio's errors: the server error tree (`server.errors`) under the names the studio uses,
+plus the one error only the studio has (control). Each maps to one HTTP status in
+`server.studio.api`."""
 
 from __future__ import annotations
 
-from server.errors import ServerError
+from server.errors import BadArgument, Conflict, NotFound, ServerError, Unavailable
+
+# The studio raises the library's errors; these names keep its call sites readable.
+StudioError = ServerError
+BadRequest = BadArgument
 
 
-class StudioError(ServerError):
-    """Base of the studio's errors; the message says what to do."""
-
-
-class BadRequest(StudioError, ValueError):
-    """Malformed input (unknown id format, bad option value)."""
-
-
-class NotFound(StudioError, LookupError):
-    """No session, model, job or scan with that id."""
-
-
-class Conflict(StudioError):
-    """The request does not fit the current state (a scan is already running, nothing to keep)."""
-
-
-class NotInControl(StudioError, PermissionError):
+class NotInControl(ServerError, PermissionError):
     """The caller does not hold control (or lacks the access token)."""
 
 
-class Unavailable(StudioError):
-    """A part of the studio that is not installed or not ready (no trained model yet)."""
+__all__ = [
+    "BadRequest",
+    "Conflict",
+    "NotFound",
+    "NotInControl",
+    "StudioError",
+    "Unavailable",
+]

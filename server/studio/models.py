@@ -8,7 +8,6 @@ the Train panel or `POST /api/models/train` chose.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import time
 from collections.abc import Callable
@@ -103,7 +102,7 @@ def _enbip_job(
     if not 3 <= n_basis <= 60:
         raise BadRequest("n_basis must lie in [3, 60]")
     try:
-        from server.train_enbip import train_enbip
+        from server.pipelines.train_enbip import train_enbip
     except ImportError as exc:
         raise Unavailable(f"`liverscan train enbip` is not available: {exc}") from None
     which = ",".join(sessions) if sessions else "good"
@@ -145,10 +144,8 @@ def _seg_job(
     epochs = int(request.get("epochs") or 15)
     if not 1 <= epochs <= 500:
         raise BadRequest("epochs must lie in [1, 500]")
-    try:
-        module = importlib.import_module("server.train_seg")
-    except ImportError as exc:
-        raise Unavailable(f"`liverscan train seg` is not available: {exc}") from None
+    from server.pipelines import train_seg as module
+
     parser = argparse.ArgumentParser(add_help=False)
     module.add_arguments(parser)
     args = parser.parse_args(["--arch", arch, "--epochs", str(epochs)])

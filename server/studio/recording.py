@@ -1,6 +1,6 @@
 """The Record workflow: Record → Stop → Keep (outcome, notes) or Discard.
 
-Ticks reach the crash-safe recorder (`server.recorder.Recorder`) from the sim thread through a
+Ticks reach the crash-safe recorder (`sessions.recorder.Recorder`) from the sim thread through a
 loop listener; `on_tick` only queues, so recording never stalls the 20 Hz loop.
 """
 
@@ -55,7 +55,7 @@ class Take:
         Raises:
             Conflict: a take is already recording or waits for Keep / Discard.
         """
-        from server.recorder import Recorder
+        from server.sessions.recorder import Recorder
 
         with self._lock:
             if self.state != TakeState.IDLE:

@@ -1,6 +1,6 @@
 """Autonomous scans in the studio: one at a time, stepped tick by tick on the sim thread.
 
-The scan itself (S1 then S2, Algorithm 1) is `server.scan_runner`; this module wraps it as a
+The scan itself (S1 then S2, Algorithm 1) is `pipelines.scan_runner`; this module wraps it as a
 `TickController`, keeps the live status, the plot history and the plan the scene draws (S1
 search path, enBIP's predicted future path), and stores each scan's report under
 `<data>/scans/<id>.json` (the same keys as `liverscan scan --json`). An emergency stop ends the
@@ -35,7 +35,7 @@ STRATEGIES = ("A", "B", "C", "D")
 HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
 ESTOP_MESSAGE = "emergency stop: the arm stopped where it was"
 SHUTDOWN = ("interrupted", "the studio shut down during the scan")
-TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.scan_runner.TRUTH_MASKS)
+TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.pipelines.scan_runner.TRUTH_MASKS)
 PLAN_EVERY_TICKS = 4  # the scene's S1 path and enBIP prediction refresh at 5 Hz
 PLAN_POINTS = 25  # points along the predicted future path
 PLAN_MEMBERS = 8  # ensemble members drawn as the prediction's spread
@@ -115,7 +115,7 @@ def _f(value: Any) -> float:
 class ScanManager:
     """Starts, stops and remembers scans.
 
-    A scan is `server.scan_runner.run_scan` (the same code as `liverscan scan`) on the loop's
+    A scan is `pipelines.scan_runner.run_scan` (the same code as `liverscan scan`) on the loop's
     own rig: the loop hands itself over for the scan's duration (`SimLoop.run_exclusive`), and
     `run_scan`'s per-tick callback publishes each tick, paces it to real time and serves the
     UI's and the API's calls in between.
@@ -157,7 +157,7 @@ class ScanManager:
         """
         opts = options.validated()
         try:
-            from server import scan_runner
+            from server.pipelines import scan_runner
         except ImportError as exc:
             raise Unavailable(f"autonomous scans are not available: {exc}") from None
         from server.errors import ServerError
@@ -267,7 +267,7 @@ class ScanManager:
             self.loop.abort_exclusive()
 
     def _scan_done(self, future: Any) -> None:
-        from server.scan_runner import ScanInterrupted
+        from server.pipelines.scan_runner import ScanInterrupted
 
         self.policy = None
         try:

@@ -70,8 +70,8 @@ def start_studio(
     """
     import uvicorn
 
-    from server.api import create_app
-    from server.studio.ui import StudioUI
+    from server.studio.api import create_app
+    from server.studio.ui.app import StudioUI
 
     if not is_loopback(host) and not config.token:
         raise BadRequest(

@@ -110,7 +110,7 @@ class Studio:
     def start(self) -> None:
         """Salvage recordings cut short by a crash, then start the run loop (builds the rig)."""
         try:
-            from server.sessions import SessionLibrary
+            from server.sessions.library import SessionLibrary
 
             salvaged = SessionLibrary(self.data_root).salvaged
             if salvaged:
@@ -318,8 +318,8 @@ class Studio:
 
     # ---- sessions ----------------------------------------------------------------------------
     def library(self) -> Any:
-        """The session library of the data folder (`server.sessions.SessionLibrary`)."""
-        from server.sessions import SessionLibrary
+        """The session library of the data folder (`server.sessions.library.SessionLibrary`)."""
+        from server.sessions.library import SessionLibrary
 
         return SessionLibrary(self.data_root, salvage=False)
 
@@ -337,7 +337,7 @@ class Studio:
 
     def get_session(self, session_id: str) -> dict[str, Any]:
         """One session's metadata."""
-        from server.sessions import SessionEntry, read_info
+        from server.sessions.library import SessionEntry, read_info
 
         path = self.session_file(session_id)
         out = SessionEntry(path, _sessions_call(read_info, path)).to_json()

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from server.bench_studio import CHROMIUM, CHROMIUM_ARGS
+from server.cli.bench.studio import CHROMIUM, CHROMIUM_ARGS
 
 VIEWPORT = {"width": 1100, "height": 720}
 
@@ -51,7 +51,7 @@ def scan_ready(running: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
     from _scan_setup import record_fast_demos
 
     from server.cli import main
-    from server.scan_runner import enbip_dirs, load_or_calibrate
+    from server.pipelines.scan_runner import enbip_dirs, load_or_calibrate
 
     demos = tmp_path_factory.mktemp("scan-demos")
     record_fast_demos(demos, count=3)

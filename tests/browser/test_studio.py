@@ -42,7 +42,7 @@ def _project(client: Any, point: np.ndarray, width: float, height: float) -> tup
 
 def _drag_gizmo_along_x(page: Any, client: Any, T: np.ndarray) -> bool:
     """Look at the probe from a known pose and drag the gizmo's x arrow by about 10 cm."""
-    from server.studio.panel_record import GIZMO_SCALE
+    from server.studio.ui.record import GIZMO_SCALE
 
     client.camera.up_direction = (0.0, 0.0, 1.0)
     client.camera.position = T[:3, 3] + np.array([0.05, -0.45, 0.30])

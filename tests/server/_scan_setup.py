@@ -2,7 +2,7 @@
 (no arm physics), stored as demo sessions through the real recorder.
 
 Recording 50 demos through the arm takes minutes; the tests need a handful in seconds. Scans in
-the tests use `seg_model="truth"` (`server.scan_runner.truth_masks`, the simulator's mask) in
+the tests use `seg_model="truth"` (`scan_runner.truth_masks`, the simulator's mask) in
 place of a trained network, as `liverscan scan --seg-model truth` does.
 """
 
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from learner.image_state import image_state
-from server.recorder import Recorder, TickSample
-from server.session_schema import LandmarkSource, Outcome, SessionKind, SessionSource
+from server.sessions.recorder import Recorder, TickSample
+from server.sessions.schema import LandmarkSource, Outcome, SessionKind, SessionSource
 from sim.phantom import Phantom
 from sim.sonographer import scripted_demo
 from sim.ultrasound import UltrasoundSim

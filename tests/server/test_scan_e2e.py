@@ -11,10 +11,10 @@ from _scan_setup import record_fast_demos
 
 from learner.scan import ScanConfig
 from server.cli import main
-from server.evaluate_scan import evaluate, repeatability
-from server.scan_runner import CLEAR_VIEW_M, load_or_calibrate, run_scan
-from server.session_schema import MaskSource
-from server.sessions import load_session
+from server.pipelines.evaluate_scan import evaluate, repeatability
+from server.pipelines.scan_runner import CLEAR_VIEW_M, load_or_calibrate, run_scan
+from server.sessions.library import load_session
+from server.sessions.schema import MaskSource
 from sim.rig import SimRig
 
 REPORT_KEYS = {

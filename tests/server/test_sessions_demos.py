@@ -11,15 +11,9 @@ import pytest
 from _sessions_fakes import record, samples
 
 from server.cli import main
-from server.demos import demo_seed, demo_set
 from server.errors import InvalidArgument
-from server.sessions import SessionLibrary, load_session
-
-
-@pytest.fixture(autouse=True)
-def _demos_command_only(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Build the CLI with the demos commands only (the others import torch, pybullet...)."""
-    monkeypatch.setattr("server.cli.COMMAND_MODULES", ("server.cmd_demos",))
+from server.pipelines.demos import demo_seed, demo_set
+from server.sessions.library import SessionLibrary, load_session
 
 
 def test_demo_set_shapes_and_metadata(tmp_path: Path) -> None:
@@ -115,7 +109,7 @@ def test_generate_at_a_and_b_records_demos_with_the_same_w_trajectory(
 def test_generate_keeps_going_when_one_demo_fails(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from server import demos
+    from server.pipelines import demos
 
     calls: list[int] = []
 

@@ -13,8 +13,8 @@ from _sessions_fakes import ellipse_mask, record, samples
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from learner.image_state import image_state
-from server import session_schema as ss
-from server.sessions import load_session, read_info
+from server.sessions import schema as ss
+from server.sessions.library import load_session, read_info
 
 # Required fields of Foxglove's well-known schemas (foxglove-sdk schemas/jsonschema/*.json).
 FOXGLOVE_REQUIRED = {

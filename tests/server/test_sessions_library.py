@@ -14,18 +14,18 @@ from _sessions_fakes import record, samples
 from mcap.reader import SeekingReader
 from mcap.writer import Writer
 
-from server import session_schema as ss
-from server import sessions as sessions_module
 from server.cli import main
 from server.errors import InvalidArgument, InvalidSession, ServerError, SessionNotFound
-from server.recorder import Recorder
-from server.sessions import SessionLibrary, check_session, iter_sessions, load_session, read_info
-
-
-@pytest.fixture(autouse=True)
-def _demos_command_only(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Build the CLI with the demos commands only (the others import torch, pybullet...)."""
-    monkeypatch.setattr("server.cli.COMMAND_MODULES", ("server.cmd_demos",))
+from server.sessions import library as sessions_module
+from server.sessions import schema as ss
+from server.sessions.library import (
+    SessionLibrary,
+    check_session,
+    iter_sessions,
+    load_session,
+    read_info,
+)
+from server.sessions.recorder import Recorder
 
 
 def _without_topic(src: Path, dst: Path, topic: str) -> None:

@@ -14,8 +14,8 @@ import pytest
 from _sessions_fakes import record, samples
 
 from server.errors import RecorderError
-from server.recorder import PART_SUFFIX, Recorder
-from server.sessions import SessionLibrary, load_session
+from server.sessions.library import SessionLibrary, load_session
+from server.sessions.recorder import PART_SUFFIX, Recorder
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -25,7 +25,7 @@ _RECORD_FOREVER = """
 import sys, time
 sys.path.insert(0, {here!r})
 from _sessions_fakes import samples
-from server.recorder import Recorder
+from server.sessions.recorder import Recorder
 rec = Recorder.start({root!r}, kind="demo", source="browser", operator="crash test")
 ticks = samples(150, frames=True)
 t0 = time.monotonic()
@@ -71,7 +71,7 @@ import resource, signal, sys
 sys.path.insert(0, {here!r})
 from _sessions_fakes import samples
 from server.errors import RecorderError
-from server.recorder import Recorder
+from server.sessions.recorder import Recorder
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
 resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
 rec = Recorder.start({root!r}, kind="demo", source="browser", flush_interval_s=0.05,

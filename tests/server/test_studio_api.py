@@ -12,8 +12,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server.api import create_app
 from server.studio import BadRequest, Studio, StudioConfig, start_studio
+from server.studio.api import create_app
 from server.studio.ids import check_id
 
 TOKEN = "s3cret-token"

@@ -161,7 +161,7 @@ def test_hand_guiding_moves_the_probe_at_a_bounded_speed(tmp_path: Path) -> None
 
 
 def test_scene_uses_the_simulators_kinematics() -> None:
-    from server.studio.scene import load_ur3_model
+    from server.studio.ui.scene import load_ur3_model
     from sim.ur3 import JOINT_NAMES, T_flange_probe, dh_forward_kinematics
 
     urdf = load_ur3_model()
@@ -178,8 +178,8 @@ def test_scene_uses_the_simulators_kinematics() -> None:
 
 
 def test_fan_geometry_matches_the_ultrasound_scan_conversion() -> None:
-    from server.studio.scene import R_PROBE_IMAGE
-    from server.studio.us_view import fan_geometry, fan_rgba, overlay_mask
+    from server.studio.ui.scene import R_PROBE_IMAGE
+    from server.studio.ui.us_view import fan_geometry, fan_rgba, overlay_mask
     from sim.phantom import Phantom
     from sim.ultrasound import UltrasoundSim
 
@@ -243,7 +243,7 @@ def test_scan_options_name_their_bad_option() -> None:
 def test_scan_life_cycle_stop_and_emergency_stop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import server.scan_runner as scan_runner
+    import server.pipelines.scan_runner as scan_runner
     from server.studio import ScanOptions, Unavailable
 
     s = Studio(StudioConfig(data_root=tmp_path, rig="fake"))

@@ -14,7 +14,7 @@ import pytest
 from _scan_setup import record_fast_demos
 
 from server.cli import main
-from server.scan_runner import load_or_calibrate, load_scan_model, resolve_enbip
+from server.pipelines.scan_runner import load_or_calibrate, load_scan_model, resolve_enbip
 from server.studio import ScanOptions, StudioConfig
 from server.studio.plan import member_predictions
 from sim.rig import SimRig
@@ -122,7 +122,7 @@ def test_scene_draws_the_search_path_and_the_predicted_path(running: Any) -> Non
 
 
 def test_an_emergency_stop_keeps_the_scans_recording(running: Any, data: Path) -> None:
-    from server.sessions import load_session
+    from server.sessions.library import load_session
 
     studio = running.studio
     scan = studio.start_scan(None, TRUTH)

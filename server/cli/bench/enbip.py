@@ -1,0 +1,107 @@
+"""`liverscan bench enbip`: one enBIP step at the paper's sizes (D=12, B=15, N=50, latent 182).
+
+Fits N synthetic correlated demos of 250–350 steps, then runs full inference runs on held-out
+demos (strategy A, all dimensions observed), timing every ``run.step`` call. The first run is a
+warm-up (it includes loading or compiling the step kernel) and is not timed. Also times the plain
+vectorised ``"reference"`` step on the same inputs and reports the largest difference between
+the two, and the phase error of the estimate against the known true phase.
+
+The random normals of NOISE_BLOCK steps are drawn in one generator call, so one step in
+NOISE_BLOCK is slower: the mean includes that cost, the median mostly does not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from learner.enbip import NOISE_BLOCK, EnBIP
+from learner.synthetic import SyntheticTask
+from server.cli.bench import timing_summary
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--runs", type=int, default=10, help="timed inference runs (default 10)")
+    parser.add_argument("--demos", type=int, default=50, help="demos N = ensemble size (50)")
+    parser.add_argument("--dims", type=int, default=12, help="state dimension D (12)")
+    parser.add_argument("--basis", type=int, default=15, help="basis functions B (15)")
+    parser.add_argument(
+        "--reference-runs", type=int, default=2, help="runs of the reference step (default 2)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def _run(
+    model: EnBIP, y: np.ndarray, seed: int, method: str
+) -> tuple[list[float], list[float], list[Any]]:
+    """Wall-clock and thread-CPU seconds of every step, and the estimates."""
+    run = model.start(rng=np.random.default_rng(seed), method=method)  # type: ignore[arg-type]
+    wall: list[float] = []
+    cpu: list[float] = []
+    estimates = []
+    clock, cpu_clock = time.perf_counter, time.thread_time
+    for obs in y:
+        c0 = cpu_clock()
+        t0 = clock()
+        est = run.step(obs)
+        t1 = clock()
+        cpu.append(cpu_clock() - c0)
+        wall.append(t1 - t0)
+        estimates.append(est)
+    return wall, cpu, estimates
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    rng = np.random.default_rng(args.seed)
+    task = SyntheticTask.create(rng, n_dims=args.dims)
+    demos = task.demos(rng, args.demos, 250, 350)
+    t0 = time.perf_counter()
+    model = EnBIP.fit(demos, n_basis=args.basis)
+    fit_s = time.perf_counter() - t0
+
+    tests = [task.demo(rng, int(rng.integers(250, 351))) for _ in range(args.runs + 1)]
+    t0 = time.perf_counter()
+    _run(model, tests[0][0], args.seed, "fast")  # warm-up: loads or compiles the kernel
+    warmup_s = time.perf_counter() - t0
+
+    samples: list[float] = []
+    cpu_samples: list[float] = []
+    errors: list[float] = []
+    for k, (y, phase) in enumerate(tests[1:]):
+        times, cpu, ests = _run(model, y, args.seed + k, "fast")
+        samples += times
+        cpu_samples += cpu
+        errors += [abs(e.phase - p) for e, p in zip(ests, phase, strict=True)]
+
+    ref_samples: list[float] = []
+    max_diff = 0.0
+    for k, (y, _) in enumerate(tests[1 : 1 + args.reference_runs]):
+        times, _, ref = _run(model, y, args.seed + k, "reference")
+        _, _, fast = _run(model, y, args.seed + k, "fast")
+        ref_samples += times
+        for a, b in zip(fast, ref, strict=True):
+            max_diff = max(max_diff, float(np.abs(a.prediction - b.prediction).max()))
+
+    result: dict[str, Any] = {
+        **timing_summary(samples, "step"),
+        # Thread CPU time: what the step costs when other processes compete for the cores.
+        "step_cpu_ms_median": float(np.median(cpu_samples)) * 1e3,
+        "steps_timed": len(samples),
+        "fit_s": fit_s,
+        "warmup_run_s": warmup_s,
+        "phase_mae": float(np.mean(errors)),
+        "state_dim": model.state_dim,
+        "ensemble": model.n_demos,
+        "dims": model.n_dims,
+        "n_basis": model.n_basis,
+        # One step in this many also draws the next block of random normals (in the mean and
+        # the tail, rarely in the median).
+        "noise_block_steps": NOISE_BLOCK,
+    }
+    if ref_samples:
+        result.update(timing_summary(ref_samples, "reference_step"))
+        result["fast_vs_reference_max_abs_diff"] = max_diff
+    return result

@@ -1,0 +1,150 @@
+"""`liverscan bench sessions`: recording speed, listing time for 200 sessions, salvage time.
+
+Synthetic ticks (256x256 B-mode frame, mask, poses, wrenches) go through the real `Recorder`;
+with ``--demos N`` the scripted sonographer on the simulated rig is timed too (× real time).
+Runs in a temporary folder unless ``--keep`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.cli.bench import timing_summary
+from server.sessions import schema as ss
+from server.sessions.library import SessionLibrary, read_info, salvage_part
+from server.sessions.recorder import PART_SUFFIX, Recorder, TickSample
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--ticks", type=int, default=600, help="ticks per synthetic session (default 600 = 30 s)"
+    )
+    parser.add_argument(
+        "--sessions", type=int, default=200, help="sessions in the listing test (default 200)"
+    )
+    parser.add_argument("--repeats", type=int, default=5, help="timing repeats (default 5)")
+    parser.add_argument(
+        "--demos", type=int, default=0, help="also time N scripted demos on the simulated rig"
+    )
+    parser.add_argument("--keep", action="store_true", help="keep the benchmark's files")
+
+
+def _samples(n: int, seed: int = 0) -> list[TickSample]:
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:256, 0:256]
+    out = []
+    for k in range(n):
+        u = k / max(n - 1, 1)
+        mask = ((xx - 90 - 60 * u) / 50) ** 2 + ((yy - 130) / 30) ** 2 <= 1
+        us = np.clip(40 + 120 * mask + rng.normal(0, 20, mask.shape), 0, 255).astype(np.uint8)
+        T = np.eye(4)
+        T[:3, 3] = [0.1 * u, 0.3, 0.05]
+        w = np.r_[0.0, 0.0, 14.0, 0.0, 0.0, 0.0]
+        out.append(
+            TickSample(
+                t_s=k * 0.05,
+                T_base_probe=T,
+                T_base_flange=T,
+                wrench_raw=w + rng.normal(0, 0.2, 6),
+                wrench_filtered=w,
+                joint_positions=np.zeros(6),
+                joint_velocities=np.zeros(6),
+                ultrasound=us,
+                in_contact=True,
+                coupled_fraction=1.0,
+                liver_mask=mask,
+                pose_command=T,
+            )
+        )
+    return out
+
+
+def _record(root: Path, ticks: list[TickSample]) -> tuple[Path, float]:
+    t0 = time.perf_counter()
+    rec = Recorder.start(root, kind="demo", source="scripted", drop_when_busy=False, durable=False)
+    for s in ticks:
+        rec.on_tick(s)
+    done = rec.finish()
+    return done.path, time.perf_counter() - t0
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    root = Path(tempfile.mkdtemp(prefix="liverscan-bench-sessions-"))
+    try:
+        return _run(args, root)
+    finally:
+        if args.keep:
+            print(f"benchmark files kept in {root}")
+        else:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
+    ticks = _samples(args.ticks)
+    record_s: list[float] = []
+    path = root
+    for k in range(args.repeats):
+        path, dt = _record(root / f"rec{k}", ticks)
+        record_s.append(dt)
+    recorded_s = args.ticks / ss.RATE_HZ
+    out: dict[str, Any] = {
+        "ticks_per_session": args.ticks,
+        "session_mb": round(path.stat().st_size / 2**20, 2),
+        "recorder_x_realtime_median": round(recorded_s / statistics.median(record_s), 1),
+        **timing_summary(np.array(record_s) / args.ticks, "recorder_tick"),
+    }
+
+    # listing: N sessions with sidecars, then the same without (MCAP summary path)
+    lib_root = root / "library"
+    first, _ = _record(lib_root, ticks[:40])
+    info = read_info(first)
+    for k in range(args.sessions - 1):
+        dst = first.with_name(f"copy-{k:04d}.mcap")
+        shutil.copy(first, dst)
+        ss.write_sidecar(dst, info.with_(id=dst.stem))
+    list_s, summary_s = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        n = len(SessionLibrary(lib_root).list().sessions)
+        list_s.append(time.perf_counter() - t0)
+    for _ in range(args.repeats):
+        for side in (lib_root / "sessions").glob("*.json"):
+            side.unlink()
+        t0 = time.perf_counter()
+        SessionLibrary(lib_root).list()
+        summary_s.append(time.perf_counter() - t0)
+    out["listed_sessions"] = n
+    out |= timing_summary(list_s, "list_sidecar")
+    out |= timing_summary(summary_s, "list_no_sidecar")
+
+    # salvage: a full-length session cut at 90 % as a crash would leave it
+    data = path.read_bytes()
+    salvage_s, kept = [], 0
+    for k in range(args.repeats):
+        part = root / "salvage" / "sessions" / f"cut{k}{PART_SUFFIX}"
+        part.parent.mkdir(parents=True, exist_ok=True)
+        part.write_bytes(data[: int(len(data) * 0.9)])
+        t0 = time.perf_counter()
+        entry = salvage_part(part)
+        salvage_s.append(time.perf_counter() - t0)
+        kept = entry.info.ticks if entry else 0
+    out["salvage_kept_ticks"] = f"{kept}/{args.ticks}"
+    out |= timing_summary(salvage_s, "salvage")
+
+    if args.demos > 0:
+        from server.pipelines.demos import generate_demos
+
+        rep = generate_demos(root / "demos", count=args.demos, placement="A", seed=0)
+        out["demos"] = args.demos
+        out["demos_recorded_s"] = round(rep.recorded_s, 2)
+        out["demos_wall_s"] = round(rep.wall_s, 2)
+        out["demos_x_realtime"] = round(rep.realtime_factor, 2)
+    return out

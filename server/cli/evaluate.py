@@ -1,0 +1,28 @@
+"""`liverscan evaluate seg|scan`: reproduce the paper's tables on the simulator."""
+
+from __future__ import annotations
+
+import argparse
+from types import ModuleType
+from typing import Any
+
+from server.cli.groups import register_group
+from server.pipelines import evaluate_scan, evaluate_seg
+
+EVALUATIONS: dict[str, tuple[ModuleType, str]] = {
+    "seg": (evaluate_seg, "10-fold cross-validation of the segmentation networks (Table 2)"),
+    "scan": (
+        evaluate_scan,
+        "autonomous scans: strategies A-D, force, placements (Table 3, Figs. 7-11)",
+    ),
+}
+
+
+def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
+    register_group(
+        sub,
+        parents,
+        name="evaluate",
+        help_text="evaluate on the simulator; writes tables and figures under <data>/reports/",
+        entries=EVALUATIONS,
+    )

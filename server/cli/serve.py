@@ -1,0 +1,105 @@
+"""`liverscan serve`: the browser studio (viser 3D scene + panels) and the REST API."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import threading
+from typing import Any
+
+from server.errors import InvalidArgument
+
+TOKEN_ENV = "LIVERSCAN_TOKEN"
+
+
+def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
+    """Add `liverscan serve`."""
+    p = sub.add_parser(
+        "serve",
+        parents=parents,
+        help="serve the browser studio and its REST API",
+        description=(
+            "Serve the LiverScan Studio: the simulated UR3 on the phantom with live ultrasound "
+            "in the browser (viser, default http://127.0.0.1:8080) and the REST API with a "
+            "dashboard (FastAPI, default http://127.0.0.1:8000, OpenAPI at /docs). Binding a "
+            "non-loopback address needs an access token; watchers without it are read-only."
+        ),
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="bind address of both servers (default 127.0.0.1, loopback only)",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        default=8080,
+        help="viser port (default 8080; the next free port if taken)",
+    )
+    p.add_argument(
+        "--api-port",
+        type=int,
+        default=8000,
+        help="REST API port (default 8000; the next free port if taken)",
+    )
+    p.add_argument(
+        "--token",
+        default=None,
+        help=f"access token for control and changes (default: ${TOKEN_ENV}); "
+        "required with a non-loopback --host",
+    )
+    p.add_argument(
+        "--placement",
+        default="A",
+        help="phantom placement at start: A, B or x_m,y_m,yaw_deg (default A)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    p.add_argument(
+        "--rig",
+        choices=("sim", "fake"),
+        default="sim",
+        help="sim: the pybullet lab (default); fake: kinematics only, no physics or "
+        "ultrasound (quick UI checks)",
+    )
+    p.add_argument("--duration", type=float, default=0.0, help=argparse.SUPPRESS)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the studio and serve until interrupted."""
+    from server.studio import StudioConfig, StudioError, start_studio
+
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    for name in ("port", "api_port"):
+        value = getattr(args, name)
+        if not 0 <= value <= 65535:
+            raise InvalidArgument(f"--{name.replace('_', '-')} {value} is not a port number")
+    config = StudioConfig(
+        data_root=args.data, token=token, rig=args.rig, placement=args.placement, seed=args.seed
+    )
+    print("starting the studio (building the simulated lab)...", flush=True)
+    try:
+        running = start_studio(config, host=args.host, port=args.port, api_port=args.api_port)
+    except StudioError as exc:
+        raise InvalidArgument(str(exc)) from None
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print(f"LiverScan Studio  {running.viser_url}", flush=True)
+    print(
+        f"REST API          {running.api_url}   (dashboard {running.api_url}/, "
+        f"OpenAPI {running.api_url}/docs)",
+        flush=True,
+    )
+    print(f"data              {args.data}", flush=True)
+    if token:
+        print("access token      required for control and changes", flush=True)
+    print("press Ctrl-C to stop", flush=True)
+    try:
+        done.wait(args.duration if args.duration > 0 else None)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        print("stopping...", flush=True)
+        running.stop()
+    return 0

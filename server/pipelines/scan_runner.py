@@ -1,0 +1,646 @@
+"""Run one autonomous scan on a `SimRig`, recorded as a session (the studio calls this too).
+
+`run_scan` composes the lab (`sim`) and the policy (`learner.scan`): it reuses (or runs) the
+hand-eye calibration, loads the enBIP and segmentation models, moves the arm to a seeded start
+pose near home, steps :class:`learner.scan.ScanPolicy` until it is done and records every tick
+(kind=scan, source=autonomous) with stage, phase, phase velocity, ξ error and commands.
+
+Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`):
+the policy reached φ ≥ 0.98 in S2 without any stop, and the probe pose at that moment is within
+`PLANE_TOL_MM` of the simulator's ground-truth left-lobe longitudinal standard plane pose
+(`Phantom.standard_plane_base`, face centre pressed in at the working force) and within
+`PLANE_TOL_DEG` of its orientation. Plane errors are figures against simulator truth and are
+never given to the policy.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from learner.enbip import EnBIP
+from learner.manifold import quat_from_matrix
+from learner.scan import (
+    HandEyeCalibration,
+    MarkerSpec,
+    Outcome,
+    ScanConfig,
+    ScanModel,
+    ScanPolicy,
+    ScanResult,
+    Stage,
+    Strategy,
+    TickReport,
+    calibrate,
+    calibration_poses,
+)
+from server.errors import ServerError
+
+PLANE_TOL_MM = 5.0
+PLANE_TOL_DEG = 5.0
+ENBIP_PREFIX = "enbip-"
+ENBIP_FILE = "model.npz"
+ENBIP_META = "meta.json"
+CALIBRATION_FILE = "hand_eye.json"
+START_JITTER_M = 0.015  # seeded offset of the start pose from home, per axis
+CLEAR_VIEW_M = (0.02, 0.14, 0.06)  # probe parking spot that keeps the arm out of the camera's view
+FIG7_PHASES = (0.2, 0.4, 0.6, 0.8)
+
+Segment = Callable[[np.ndarray], np.ndarray]
+
+
+class ScanSetupError(ServerError):
+    """A model, calibration or option the scan needs is missing or wrong."""
+
+
+class ScanInterrupted(ServerError):
+    """Raised by `run_scan`'s `on_tick` to end the scan at once, without retracting (the
+    studio's emergency stop); `run_scan` keeps the recording, finished with this outcome.
+
+    Args:
+        outcome: the reported outcome, e.g. `emergency_stop`.
+        message: why, in plain words.
+    """
+
+    def __init__(self, outcome: str, message: str) -> None:
+        super().__init__(message)
+        self.outcome = outcome
+        self.message = message
+
+
+# ---- models ----------------------------------------------------------------------------------
+
+
+def enbip_dirs(data_root: Path) -> list[Path]:
+    """Trained enBIP model folders, oldest first."""
+    root = Path(data_root) / "models"
+    if not root.is_dir():
+        return []
+    found = [p for p in root.glob(f"{ENBIP_PREFIX}*") if (p / ENBIP_FILE).is_file()]
+    return sorted(found, key=lambda p: p.name)
+
+
+def resolve_enbip(data_root: Path, model: str = "latest") -> Path:
+    """The folder of enBIP model `model` (an id, a folder, or `latest`).
+
+    Raises:
+        ScanSetupError: no such model.
+    """
+    if model in ("", "latest"):
+        dirs = enbip_dirs(data_root)
+        if not dirs:
+            raise ScanSetupError(
+                f"no enBIP model under {Path(data_root) / 'models'}; train one with "
+                "`liverscan train enbip` (or `liverscan bootstrap`)"
+            )
+        return dirs[-1]
+    for cand in (Path(model), Path(data_root) / "models" / model):
+        if (cand / ENBIP_FILE).is_file():
+            return cand
+    known = ", ".join(p.name for p in enbip_dirs(data_root)) or "none"
+    raise ScanSetupError(f"no enBIP model {model!r} (known: {known})")
+
+
+def load_scan_model(folder: Path) -> tuple[ScanModel, dict[str, Any]]:
+    """The scan model in `folder` and its metadata JSON."""
+    model = ScanModel.from_enbip(EnBIP.load(folder / ENBIP_FILE))
+    meta_path = folder / ENBIP_META
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    return model, meta
+
+
+TRUTH_MASKS = "truth"
+
+
+def truth_masks(rig: Any) -> Segment:
+    """The simulator's ground-truth liver mask of the current frame, in place of a network.
+
+    An oracle for evaluating the policy apart from segmentation (`--seg-model truth`); a real
+    probe has no such mask.
+    """
+    return lambda frame: rig.observe().liver_mask_truth
+
+
+def load_segmenter(
+    data_root: Path, seg_model: str | None, *, threads: int = 1
+) -> tuple[Segment, str]:
+    """`(segment, id)` for a segmentation model id/folder, or the newest one for None/latest.
+
+    `threads` are torch's: one by default, since two oversubscribe the cores beside the sim and
+    UI threads of the studio (see `liverscan bench seg`); a headless scan may use two.
+
+    Raises:
+        ScanSetupError: no model to load.
+    """
+    from learner.seg.infer import Segmenter, SegModelError, latest_model
+
+    models = Path(data_root) / "models"
+    try:
+        if seg_model in (None, "", "latest"):
+            path = latest_model(models)
+        else:
+            path = Path(seg_model)
+            if not path.exists():
+                path = models / str(seg_model)
+        seg = Segmenter.load(path, threads=threads)
+    except SegModelError as exc:
+        raise ScanSetupError(str(exc)) from None
+    return seg.predict, path.name
+
+
+# ---- hand-eye calibration ----------------------------------------------------------------------
+
+
+def calibration_path(data_root: Path) -> Path:
+    return Path(data_root) / "calibration" / CALIBRATION_FILE
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation mm, rotation deg) between two poses."""
+    dp = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) * 1e3
+    c = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+    return dp, math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
+
+
+def run_calibration(rig: Any, *, seed: int = 0, n_poses: int = 30) -> HandEyeCalibration:
+    """Eye-to-hand calibration on a SimRig: mount the flange marker, visit poses, solve AX = XB."""
+    from sim.calib_target import CalibrationTarget
+
+    target = CalibrationTarget(rig)
+    try:
+        R0 = rig.observe().T_base_probe[:3, :3]
+        poses = calibration_poses(
+            np.array([0.0, 0.30, 0.06]),
+            R0,
+            n=n_poses,
+            spread_m=0.07,
+            tilt_deg=20.0,
+            rng=np.random.default_rng(seed),
+        )
+        return calibrate(target, poses, spec=MarkerSpec(target.marker_id, target.side_m))
+    finally:
+        target.remove()
+
+
+def load_or_calibrate(
+    data_root: Path, rig: Any, *, recalibrate: bool = False, seed: int = 0
+) -> tuple[HandEyeCalibration, dict[str, Any]]:
+    """Reuse `<data>/calibration/hand_eye.json`, or calibrate now and store it.
+
+    Returns:
+        The calibration and its record (with the error against simulator truth, a report
+        figure only).
+    """
+    path = calibration_path(data_root)
+    if path.is_file() and not recalibrate:
+        record = json.loads(path.read_text())
+        return HandEyeCalibration.from_json(record), record
+    t0 = time.perf_counter()
+    cal = run_calibration(rig, seed=seed)
+    err_mm, err_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
+    record = {
+        **cal.to_json(),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "seed": seed,
+        "wall_s": time.perf_counter() - t0,
+        "truth_error_mm": err_mm,
+        "truth_error_deg": err_deg,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(path)
+    return cal, record
+
+
+# ---- the scan ----------------------------------------------------------------------------------
+
+
+@dataclass
+class ScanTrace:
+    """Per-tick series of one scan (for figures; not part of the JSON report)."""
+
+    t_s: list[float] = field(default_factory=list)
+    stage: list[str] = field(default_factory=list)
+    phase: list[float] = field(default_factory=list)
+    phase_velocity: list[float] = field(default_factory=list)
+    force_n: list[float] = field(default_factory=list)
+    position_m: list[np.ndarray] = field(default_factory=list)
+    state: list[np.ndarray] = field(default_factory=list)  # y (12,) in S2, NaN elsewhere
+    xi_error: list[float] = field(default_factory=list)
+    predicted_z: dict[float, np.ndarray] = field(default_factory=dict)  # Fig. 7
+
+
+@dataclass(frozen=True)
+class ScanReport:
+    """What `liverscan scan --json` prints (see the module docstring for `success`)."""
+
+    success: bool
+    outcome: str
+    message: str
+    strategy: str
+    placement: str
+    seed: int
+    breathing_mm: float
+    model: str
+    seg_model: str
+    stage_switch_tick: int
+    switch_waypoint: int
+    inference_steps: int
+    final_phase: float
+    final_position_m: list[float]
+    final_wxyz: list[float]
+    plane_error_mm: float
+    plane_error_deg: float
+    force_steady_mean_n: float
+    force_steady_std_n: float
+    force_max_n: float
+    force_s2_mean_n: float
+    force_s2_std_n: float
+    enbip_step_ms_mean: float
+    enbip_step_ms_std: float
+    enbip_step_ms_median: float
+    duration_s: float
+    wall_s: float
+    realtime_factor: float
+    ticks: int
+    retracted: bool
+    calibration_error_mm: float
+    calibration_error_deg: float
+    session: str
+    trace: ScanTrace | None = field(default=None, repr=False, compare=False)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("trace", None)
+        return {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()
+        }
+
+
+def _nonfinite(v: Any) -> bool:
+    return isinstance(v, float) and not math.isfinite(v)
+
+
+_SCAN_STAGE_NAMES = {Stage.S1: "S1", Stage.S2: "S2", Stage.DONE: "done"}
+
+
+def _move_to_start(rig: Any, rng: np.random.Generator, *, max_ticks: int = 80) -> None:
+    """A seeded start pose near home (runs differ in where the arm starts)."""
+    T = rig.observe().T_base_probe.copy()
+    T[:3, 3] += rng.uniform(-START_JITTER_M, START_JITTER_M, 3)
+    rig.command_pose(T)
+    for _ in range(max_ticks):
+        obs = rig.tick()
+        if np.linalg.norm(obs.T_base_probe[:3, 3] - T[:3, 3]) < 1e-3:
+            break
+
+
+def run_scan(
+    data_root: Path,
+    *,
+    model: str = "latest",
+    strategy: str = "A",
+    placement: str = "A",
+    breathing_mm: float = 0.0,
+    breathing_period_s: float = 4.0,
+    seed: int = 0,
+    record: bool = True,
+    recalibrate: bool = False,
+    seg_model: str | None = None,
+    segmenter_factory: Callable[[Any], Segment] | None = None,
+    config: ScanConfig | None = None,
+    on_tick: Callable[[Any, TickReport], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    keep_trace: bool = False,
+    rig: Any | None = None,
+    on_policy: Callable[[ScanPolicy], None] | None = None,
+    seg_threads: int = 1,
+) -> ScanReport:
+    """Run one full autonomous scan on a fresh `SimRig` and report it.
+
+    Args:
+        data_root: the data folder (models/, calibration/, sessions/).
+        model: enBIP model id, folder or `latest`.
+        strategy: observation strategy A–D.
+        placement: phantom placement `A`, `B` or `x_m,y_m,yaw_deg`.
+        breathing_mm: respiratory motion amplitude; `breathing_period_s` its period.
+        seed: seeds every noise source: the rig (F/T, camera, speckle, IK), the start pose and
+            the enBIP ensemble.
+        record: record the scan as a session.
+        recalibrate: run the hand-eye calibration even if one is stored.
+        seg_model: segmentation model id/folder (default: the one the enBIP model was trained
+            with, else the newest).
+        segmenter_factory: builds the segmentation function from the rig, instead of loading
+            a stored model (tests use a stand-in; the commands never pass one).
+        config: scan parameters (default: the paper's, with `strategy`).
+        on_tick: called with each observation and its report (the studio's live view); it
+            may raise `ScanInterrupted` to end the scan at once (the recording is kept).
+        should_stop: polled every tick; True stops the scan (probe retracted, outcome
+            `stopped`), e.g. the studio's Stop button.
+        keep_trace: keep per-tick series in the report (for figures).
+        rig: an existing `SimRig` to scan with (the studio's; it is not closed, and its
+            placement, seed and breathing are used as they are); None builds a fresh one.
+        on_policy: called once with the policy before its first step (the studio reads the
+            planned S1 path and the enBIP prediction from it, read-only).
+        seg_threads: torch threads of the segmentation network (see `load_segmenter`).
+
+    Raises:
+        ScanSetupError: a missing model; PlacementError for a bad placement.
+    """
+    from server.sessions.recorder import CameraFrame, Recorder
+    from server.sessions.schema import (
+        LandmarkSource,
+        MaskSource,
+        ScanState,
+        SessionKind,
+        SessionSource,
+    )
+    from server.sessions.schema import Outcome as SessionOutcome
+    from sim.rig import SimRig
+
+    try:
+        strat = Strategy(str(strategy).upper())
+    except ValueError:
+        raise ScanSetupError(f"unknown strategy {strategy!r}: use A, B, C or D") from None
+    data_root = Path(data_root)
+    model_dir = resolve_enbip(data_root, model)
+    scan_model, meta = load_scan_model(model_dir)
+    segment: Segment | None = None
+    seg_id = "custom"
+    if segmenter_factory is None and seg_model == TRUTH_MASKS:
+        segmenter_factory = truth_masks
+        seg_id = TRUTH_MASKS
+    if segmenter_factory is None:
+        segment, seg_id = load_segmenter(
+            data_root, seg_model or meta.get("seg_model"), threads=seg_threads
+        )
+    cfg = config or ScanConfig(strategy=strat, clear_view_position_m=CLEAR_VIEW_M)
+    if cfg.strategy is not strat:
+        cfg = replace(cfg, strategy=strat)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    own_rig = rig is None
+    if rig is None:
+        rig = SimRig(
+            placement,
+            seed=seed,
+            breathing_amplitude_mm=breathing_mm,
+            breathing_period_s=breathing_period_s,
+        )
+    # Compile / load the enBIP step kernel now, so the scan's per-step times are honest.
+    scan_model.enbip.start(rng=0).step(np.zeros(scan_model.enbip.n_dims))
+    if segmenter_factory is not None:
+        segment = segmenter_factory(rig)
+    assert segment is not None
+    rec = None
+    try:
+        cal, _ = load_or_calibrate(data_root, rig, recalibrate=recalibrate, seed=0)
+        cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
+        _move_to_start(rig, rng)
+        policy = ScanPolicy(rig, scan_model, segment, cal.T_base_camera, config=cfg, rng=rng)
+        if on_policy is not None:
+            on_policy(policy)
+        if record:
+            frame = rig.rgbd()
+            pl = rig.phantom.placement
+            rec = Recorder.start(
+                data_root,
+                kind=SessionKind.SCAN,
+                source=SessionSource.AUTONOMOUS,
+                operator="autonomous",
+                notes=f"strategy {strat.value}",
+                placement=pl.name,
+                phantom=rig.phantom.params(),
+                model_ids=(model_dir.name, seg_id),
+                seed=seed,
+                mask_source=MaskSource.TRUTH if seg_id == TRUTH_MASKS else MaskSource.SEGMENTATION,
+                camera=CameraFrame(frame.rgb, frame.depth_m, frame.K, cal.T_base_camera),
+                drop_when_busy=False,
+                durable=False,
+            )
+        trace = ScanTrace()
+        forces: list[float] = []
+        steady: list[float] = []
+        s2_forces: list[float] = []
+        t_start = rig.observe().t_s
+        wall0 = time.perf_counter()
+        landmarks_sent = False
+        obs: Any = rig.observe()
+        interrupted: ScanInterrupted | None = None
+        while True:
+            if should_stop is not None and not policy.done and should_stop():
+                policy.request_stop()
+            report = policy.step(obs)
+            force = float(obs.wrench_filtered[2])
+            forces.append(force)
+            if report.stage in (Stage.S1, Stage.S2) and obs.in_contact:
+                steady.append(force)
+                if report.stage is Stage.S2:
+                    s2_forces.append(force)
+            if rec is not None:
+                if not landmarks_sent and policy.landmarks is not None:
+                    rec.set_landmarks(policy.landmarks.base, source=LandmarkSource.ARUCO)
+                    landmarks_sent = True
+                extra: dict[str, Any] = {
+                    "scan_state": ScanState(
+                        stage=_SCAN_STAGE_NAMES.get(report.stage, str(report.stage)),
+                        phase=report.phase,
+                        phase_velocity=report.phase_velocity,
+                        image_state_error=report.xi_error,
+                        waypoint=report.waypoint if report.waypoint >= 0 else None,
+                    ),
+                    "admittance_force_n": cfg.force_n if policy.admittance_on else None,
+                }
+                if report.command is not None:
+                    extra["pose_command"] = report.command
+                if report.mask is not None:
+                    extra["liver_mask"] = report.mask
+                    extra["image_state"] = report.xi
+                else:
+                    extra["liver_mask"] = None
+                rec.on_tick(obs, **extra)
+            if keep_trace:
+                _trace_tick(trace, policy, obs, report)
+            if on_tick is not None:
+                try:
+                    on_tick(obs, report)
+                except ScanInterrupted as stop:
+                    interrupted = stop
+                    break
+            if policy.done:
+                break
+            obs = rig.tick()
+        wall = time.perf_counter() - wall0
+        duration = float(obs.t_s - t_start)
+        result = policy.result if interrupted is None else _interrupted_result(policy, obs)
+        assert result is not None
+        outcome = result.outcome.value if interrupted is None else interrupted.outcome
+        message = result.message if interrupted is None else interrupted.message
+        session = ""
+        plane_mm, plane_deg = _plane_error(result, rig)
+        success = bool(result.completed and plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
+        if rec is not None:
+            done = rec.finish(
+                outcome=SessionOutcome.GOOD if success else SessionOutcome.BAD,
+                notes=f"strategy {strat.value}; {outcome}: {message}",
+            )
+            session = str(done.path)
+            rec = None
+        report_out = _report(
+            result,
+            success=success,
+            strategy=strat.value,
+            placement=rig.phantom.placement.name,
+            seed=seed,
+            breathing_mm=breathing_mm,
+            model=model_dir.name,
+            seg_model=seg_id,
+            plane=(plane_mm, plane_deg),
+            forces=forces,
+            steady=steady,
+            s2_forces=s2_forces,
+            duration=duration,
+            wall=wall,
+            cal=(cal_mm, cal_deg),
+            session=session,
+            trace=trace if keep_trace else None,
+        )
+        return replace(report_out, outcome=outcome, message=message)
+    finally:
+        if rec is not None:
+            rec.abort()
+        if own_rig:
+            rig.close()
+
+
+def _interrupted_result(policy: ScanPolicy, obs: Any) -> ScanResult:
+    """The scan as far as it got when `on_tick` interrupted it (the arm stopped where it was)."""
+    im = policy.imitation
+    return ScanResult(
+        outcome=Outcome.STOPPED,  # the report and the session carry the interruption's outcome
+        message="interrupted",
+        ticks=policy.tick,
+        stage_switch_tick=policy.stage_switch_tick,
+        switch_waypoint=policy.switch_waypoint,
+        inference_steps=im.run.n_steps if im is not None else 0,
+        final_phase=im.run.phase if im is not None else math.nan,
+        T_base_probe_final=np.asarray(obs.T_base_probe, dtype=float).copy(),
+        enbip_step_s=tuple(im.step_s) if im is not None else (),
+        retracted=not bool(obs.in_contact),
+    )
+
+
+def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:
+    if result.T_base_probe_final is None:
+        return math.nan, math.nan
+    return pose_error(result.T_base_probe_final, rig.phantom.standard_plane_base())
+
+
+def _trace_tick(trace: ScanTrace, policy: ScanPolicy, obs: Any, report: TickReport) -> None:
+    trace.t_s.append(float(obs.t_s))
+    trace.stage.append(str(report.stage))
+    trace.phase.append(report.phase)
+    trace.phase_velocity.append(report.phase_velocity)
+    trace.force_n.append(float(obs.wrench_filtered[2]))
+    trace.position_m.append(np.asarray(obs.T_base_probe[:3, 3], dtype=float).copy())
+    trace.xi_error.append(report.xi_error)
+    im = policy.imitation
+    if report.stage is Stage.S2 and im is not None and report.prediction is not None:
+        trace.state.append(im.state(report.xi, obs.T_base_probe))
+        for ph in FIG7_PHASES:
+            if ph not in trace.predicted_z and report.phase >= ph:
+                grid = np.linspace(0.0, 1.0, 101)
+                trace.predicted_z[ph] = np.asarray(im.run.predict(grid))[:, 8].copy()
+    else:
+        trace.state.append(np.full(12, np.nan))
+
+
+def _report(
+    result: ScanResult,
+    *,
+    success: bool,
+    strategy: str,
+    placement: str,
+    seed: int,
+    breathing_mm: float,
+    model: str,
+    seg_model: str,
+    plane: tuple[float, float],
+    forces: list[float],
+    steady: list[float],
+    s2_forces: list[float],
+    duration: float,
+    wall: float,
+    cal: tuple[float, float],
+    session: str,
+    trace: ScanTrace | None,
+) -> ScanReport:
+    T = result.T_base_probe_final
+    pos = [float(v) for v in T[:3, 3]] if T is not None else [math.nan] * 3
+    wxyz = [float(v) for v in quat_from_matrix(T[:3, :3])] if T is not None else [math.nan] * 4
+    steps_ms = np.asarray(result.enbip_step_s, dtype=float) * 1e3
+    st = np.asarray(steady, dtype=float)
+    # Steady state: S1 and S2 in contact, after the first second of S1.
+    st = st[20:] if st.size > 40 else st
+    return ScanReport(
+        success=success,
+        outcome=result.outcome.value,
+        message=result.message,
+        strategy=strategy,
+        placement=placement,
+        seed=seed,
+        breathing_mm=breathing_mm,
+        model=model,
+        seg_model=seg_model,
+        stage_switch_tick=result.stage_switch_tick,
+        switch_waypoint=result.switch_waypoint,
+        inference_steps=result.inference_steps,
+        final_phase=result.final_phase,
+        final_position_m=pos,
+        final_wxyz=wxyz,
+        plane_error_mm=plane[0],
+        plane_error_deg=plane[1],
+        force_steady_mean_n=float(st.mean()) if st.size else math.nan,
+        force_steady_std_n=float(st.std()) if st.size else math.nan,
+        force_max_n=float(np.max(forces)) if forces else math.nan,
+        force_s2_mean_n=float(np.mean(s2_forces)) if s2_forces else math.nan,
+        force_s2_std_n=float(np.std(s2_forces)) if s2_forces else math.nan,
+        enbip_step_ms_mean=float(steps_ms.mean()) if steps_ms.size else math.nan,
+        enbip_step_ms_std=float(steps_ms.std()) if steps_ms.size else math.nan,
+        enbip_step_ms_median=float(np.median(steps_ms)) if steps_ms.size else math.nan,
+        duration_s=duration,
+        wall_s=wall,
+        realtime_factor=duration / wall if wall > 0 else math.nan,
+        ticks=result.ticks,
+        retracted=result.retracted,
+        calibration_error_mm=cal[0],
+        calibration_error_deg=cal[1],
+        session=session,
+        trace=trace,
+    )
+
+
+__all__ = [
+    "PLANE_TOL_DEG",
+    "PLANE_TOL_MM",
+    "Outcome",
+    "ScanInterrupted",
+    "ScanReport",
+    "ScanSetupError",
+    "ScanTrace",
+    "enbip_dirs",
+    "load_or_calibrate",
+    "load_scan_model",
+    "load_segmenter",
+    "resolve_enbip",
+    "run_calibration",
+    "run_scan",
+]

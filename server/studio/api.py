@@ -1,0 +1,321 @@
+"""The studio's REST API (FastAPI; OpenAPI at /docs) and the dashboard page in `web/`.
+
+Every route calls the same `server.studio.Studio` methods as the browser panels. Ids in paths
+are validated (no path traversal); bad input gets a 4xx with a message, never a 5xx. When the
+studio has an access token, every mutating call needs it (`Authorization: Bearer <token>` or
+`X-LiverScan-Token: <token>`); reading is open to watchers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path as FsPath
+from typing import Annotated, Any, Literal
+
+from fastapi import Depends, FastAPI, Header, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, StreamingResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.studio.errors import (
+    BadRequest,
+    Conflict,
+    NotFound,
+    NotInControl,
+    StudioError,
+    Unavailable,
+)
+from server.studio.ids import ID_PATTERN
+from server.studio.scans import ScanOptions
+from server.studio.studio import Studio
+
+WEB_DIR = FsPath(__file__).resolve().parents[2] / "web"
+API_VERSION = "1"
+
+SessionId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="session id")]
+JobId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="job id")]
+ScanId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="scan id")]
+IdStr = Annotated[str, Field(pattern=ID_PATTERN, max_length=128)]
+
+_STATUS = {BadRequest: 400, NotInControl: 403, NotFound: 404, Conflict: 409, Unavailable: 409}
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LabelRequest(_Body):
+    """Outcome label and optional notes of a session."""
+
+    outcome: Literal["good", "bad", "unlabelled"]
+    notes: str | None = Field(default=None, max_length=4000)
+
+
+class TrimRequest(_Body):
+    """Seconds from the session start to keep; both omitted: cut the idle ends."""
+
+    start_s: float | None = Field(default=None, ge=0.0, le=1e6, allow_inf_nan=False)
+    end_s: float | None = Field(default=None, ge=0.0, le=1e6, allow_inf_nan=False)
+
+
+class TrainRequest(_Body):
+    """What to train and from which sessions (default: demos labelled good)."""
+
+    kind: Literal["enbip", "seg"] = "enbip"
+    sessions: list[IdStr] = Field(default_factory=list, max_length=2000)
+    n_basis: int = Field(default=15, ge=3, le=60)
+    seg_model: Literal["uvmunet", "unet"] = "uvmunet"
+    epochs: int = Field(default=15, ge=1, le=500)
+
+
+class ScanRequest(_Body):
+    """The options of `liverscan scan`."""
+
+    model: str = Field(default="", max_length=128, pattern=r"^$|" + ID_PATTERN)
+    placement: str = Field(default="A", min_length=1, max_length=64)
+    strategy: Literal["A", "B", "C", "D"] = "A"
+    breathing_mm: float = Field(default=0.0, ge=0.0, le=30.0, allow_inf_nan=False)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    seg_model: str = Field(
+        default="",
+        max_length=128,
+        pattern=r"^$|" + ID_PATTERN,
+        description="segmentation model id; '' = the enBIP model's (or the newest); "
+        "'truth' = the simulator's ground-truth masks",
+    )
+
+
+class Message(BaseModel):
+    """An error or a short acknowledgement."""
+
+    detail: str
+
+
+def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
+    """The FastAPI app of a running studio.
+
+    Args:
+        studio: the shared studio state.
+        viser_url: where the 3D studio is (shown on the dashboard and in /api/health).
+    """
+    app = FastAPI(
+        title="LiverScan Studio API",
+        version=API_VERSION,
+        description="Sessions, models, training jobs, autonomous scans and live state of the "
+        "LiverScan Studio (Ma et al., 2026). Mutating calls need the access token when the "
+        "studio has one.",
+    )
+    app.state.studio = studio
+    app.state.viser_url = viser_url
+
+    @app.exception_handler(StudioError)
+    async def studio_error(request: Request, exc: StudioError) -> JSONResponse:
+        status = next((s for cls, s in _STATUS.items() if isinstance(exc, cls)), 400)
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        parts = []
+        for err in exc.errors()[:5]:
+            where = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
+            parts.append(f"{where}: {err.get('msg', 'invalid')}")
+        return JSONResponse({"detail": "invalid request: " + "; ".join(parts)}, status_code=422)
+
+    def require_token(
+        authorization: Annotated[str | None, Header()] = None,
+        x_liverscan_token: Annotated[str | None, Header()] = None,
+    ) -> None:
+        token = x_liverscan_token
+        if token is None and authorization and authorization.lower().startswith("bearer "):
+            token = authorization[7:].strip()
+        if not studio.access.token_ok(token):
+            raise _Unauthorized()
+
+    class _Unauthorized(StudioError):
+        pass
+
+    @app.exception_handler(_Unauthorized)
+    async def unauthorized(request: Request, exc: _Unauthorized) -> JSONResponse:
+        return JSONResponse(
+            {
+                "detail": "this studio needs its access token for changes: send "
+                "'Authorization: Bearer <token>'"
+            },
+            status_code=401,
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+    write = [Depends(require_token)]
+    errors: dict[int | str, dict[str, Any]] = {
+        s: {"model": Message} for s in (400, 401, 403, 404, 409)
+    }
+
+    # ---- health and live state -------------------------------------------------------------
+    @app.get("/api/health", tags=["studio"])
+    def health() -> dict[str, Any]:
+        """Whether the studio runs, and how well its loop keeps time."""
+        stats = studio.loop.stats()
+        return {
+            "status": "ok" if studio.loop.running else "stopped",
+            "api_version": API_VERSION,
+            "uptime_s": round(time.time() - studio.started_s, 1),
+            "viser_url": app.state.viser_url,
+            "rig": studio.config.rig,
+            "ticks": stats.ticks,
+            "missed_ticks": stats.missed,
+            "tick_ms_median": round(stats.tick_ms_median, 3),
+            "token_required": not studio.access.open,
+        }
+
+    @app.get("/api/live", tags=["studio"])
+    def live() -> dict[str, Any]:
+        """Mode, stage, phase, force, recording and control right now."""
+        return studio.live()
+
+    @app.get("/api/events", tags=["studio"])
+    async def events(
+        rate_hz: Annotated[float, Query(gt=0.0, le=20.0)] = 5.0,
+        limit: Annotated[int, Query(ge=0, le=100000, description="0 = endless")] = 0,
+    ) -> StreamingResponse:
+        """Server-sent events: one `live` JSON object per message, for dashboards."""
+
+        async def stream() -> AsyncIterator[str]:
+            n = 0
+            while limit == 0 or n < limit:
+                yield f"event: live\ndata: {json.dumps(studio.live())}\n\n"
+                n += 1
+                await asyncio.sleep(1.0 / rate_hz)
+
+        return StreamingResponse(
+            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+        )
+
+    @app.post("/api/stop", tags=["studio"], dependencies=write, responses=errors)
+    def emergency_stop() -> dict[str, Any]:
+        """Emergency stop: scan and guidance end, the arm holds its pose."""
+        studio.emergency_stop(None)
+        return {"stopped": True}
+
+    # ---- sessions ----------------------------------------------------------------------------
+    @app.get("/api/sessions", tags=["sessions"])
+    def list_sessions(trash: bool = False) -> dict[str, Any]:
+        """Every session with its metadata and quality figures (newest first)."""
+        return {
+            "sessions": studio.list_sessions(trash=trash),
+            "problems": studio.session_problems(),
+        }
+
+    @app.get("/api/sessions/{session_id}", tags=["sessions"], responses=errors)
+    def get_session(session_id: SessionId) -> dict[str, Any]:
+        """One session's metadata."""
+        return studio.get_session(session_id)
+
+    @app.get(
+        "/api/sessions/{session_id}/download",
+        tags=["sessions"],
+        responses=errors,
+        response_class=FileResponse,
+    )
+    def download_session(session_id: SessionId) -> FileResponse:
+        """The session's MCAP file (opens in Foxglove)."""
+        path = studio.session_file(session_id)
+        return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+    @app.delete(
+        "/api/sessions/{session_id}", tags=["sessions"], dependencies=write, responses=errors
+    )
+    def delete_session(session_id: SessionId) -> dict[str, Any]:
+        """Move a session to the trash."""
+        return studio.delete_session(None, session_id)
+
+    @app.post(
+        "/api/sessions/{session_id}/restore",
+        tags=["sessions"],
+        dependencies=write,
+        responses=errors,
+    )
+    def restore_session(session_id: SessionId) -> dict[str, Any]:
+        """Bring a session back from the trash."""
+        return studio.restore_session(None, session_id)
+
+    @app.post(
+        "/api/sessions/{session_id}/label", tags=["sessions"], dependencies=write, responses=errors
+    )
+    def label_session(session_id: SessionId, body: LabelRequest) -> dict[str, Any]:
+        """Set the outcome label (good / bad / unlabelled) and optionally the notes."""
+        return studio.label_session(None, session_id, outcome=body.outcome, notes=body.notes)
+
+    @app.post(
+        "/api/sessions/{session_id}/trim", tags=["sessions"], dependencies=write, responses=errors
+    )
+    def trim_session(session_id: SessionId, body: TrimRequest) -> dict[str, Any]:
+        """Keep only part of a session."""
+        return studio.trim_session(None, session_id, start_s=body.start_s, end_s=body.end_s)
+
+    # ---- models and jobs ---------------------------------------------------------------------
+    @app.get("/api/models", tags=["models"])
+    def list_models() -> dict[str, Any]:
+        """Trained enBIP and segmentation models."""
+        return {"models": studio.list_models()}
+
+    @app.post(
+        "/api/models/train", tags=["models"], dependencies=write, responses=errors, status_code=202
+    )
+    def train(body: TrainRequest) -> dict[str, Any]:
+        """Start a training job; follow it at /api/jobs/{id}."""
+        job = studio.train(None, body.model_dump())
+        return job.to_dict()
+
+    @app.get("/api/jobs", tags=["jobs"])
+    def list_jobs() -> dict[str, Any]:
+        """Every job (newest first) with progress."""
+        return {"jobs": [j.to_dict() for j in studio.jobs.list()]}
+
+    @app.get("/api/jobs/{job_id}", tags=["jobs"], responses=errors)
+    def get_job(job_id: JobId) -> dict[str, Any]:
+        """One job's progress and result."""
+        return studio.jobs.get(job_id).to_dict()
+
+    @app.post("/api/jobs/{job_id}/cancel", tags=["jobs"], dependencies=write, responses=errors)
+    def cancel_job(job_id: JobId) -> dict[str, Any]:
+        """Ask a job to stop at its next progress report."""
+        return studio.cancel_job(None, job_id).to_dict()
+
+    # ---- scans -------------------------------------------------------------------------------
+    @app.get("/api/scans", tags=["scans"])
+    def list_scans() -> dict[str, Any]:
+        """Stored scans (newest first) and the current one."""
+        return {"current": studio.scans.status(), "scans": studio.scans.list()}
+
+    @app.post("/api/scans", tags=["scans"], dependencies=write, responses=errors, status_code=201)
+    def start_scan(body: ScanRequest) -> dict[str, Any]:
+        """Start an autonomous scan (S1 then S2) with the scan command's options."""
+        return studio.start_scan(None, ScanOptions(**body.model_dump()))
+
+    @app.get("/api/scans/current", tags=["scans"])
+    def scan_status() -> dict[str, Any]:
+        """The running (or last) scan with its live status."""
+        return studio.scans.status()
+
+    @app.post("/api/scans/stop", tags=["scans"], dependencies=write, responses=errors)
+    def stop_scan() -> dict[str, Any]:
+        """Stop the running scan (the probe retracts)."""
+        return studio.stop_scan(None)
+
+    @app.get("/api/scans/{scan_id}", tags=["scans"], responses=errors)
+    def get_scan(scan_id: ScanId) -> dict[str, Any]:
+        """A scan's record and its JSON report (the keys of `liverscan scan --json`)."""
+        return studio.scans.get(scan_id)
+
+    # ---- dashboard ---------------------------------------------------------------------------
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/web/index.html")
+
+    if WEB_DIR.is_dir():
+        app.mount("/web", StaticFiles(directory=WEB_DIR), name="web")
+    return app

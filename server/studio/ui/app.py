@@ -1,0 +1,219 @@
+"""The viser studio: a shared scene, per-browser panels, and the UI thread that draws the loop.
+
+Each browser gets its own panels (so watchers can be read-only while one browser holds
+control); the 3D scene is shared. A UI thread reads the newest tick snapshot and pushes it to
+the scene and to every browser at up to 20 Hz; the sim thread never waits for a browser.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+import viser
+
+from server.studio.errors import StudioError
+from server.studio.studio import Studio
+from server.studio.ui.scene import StudioScene
+
+log = logging.getLogger(__name__)
+F = TypeVar("F", bound=Callable[..., Any])
+
+UI_RATE_HZ = 20.0
+PLOT_EVERY = 2  # plots at 10 Hz
+
+
+def notify_errors(client: viser.ClientHandle) -> Callable[[F], F]:
+    """Decorator for GUI callbacks: studio errors become a notification in plain words."""
+
+    def wrap(fn: F) -> F:
+        @functools.wraps(fn)
+        def inner(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(*args, **kwargs)
+            except StudioError as exc:
+                client.add_notification(
+                    "Cannot do that", str(exc), color="red", auto_close_seconds=8.0
+                )
+            except Exception as exc:  # never a dead UI: tell the person, log the trace
+                traceback.print_exc()
+                client.add_notification(
+                    "Something went wrong",
+                    f"{type(exc).__name__}: {exc}",
+                    color="red",
+                    auto_close_seconds=10.0,
+                )
+            return None
+
+        return inner  # type: ignore[return-value]
+
+    return wrap
+
+
+class StudioUI:
+    """The viser side of the studio.
+
+    Args:
+        studio: the shared studio state.
+        host: bind address.
+        port: preferred port (viser moves to the next free one; read `port` after start).
+        api_url: base URL of the REST API (for download links).
+    """
+
+    def __init__(
+        self, studio: Studio, *, host: str = "127.0.0.1", port: int = 8080, api_url: str = ""
+    ) -> None:
+        self.studio = studio
+        self.api_url = api_url.rstrip("/")
+        self.server = viser.ViserServer(
+            host=host, port=port, label="LiverScan Studio", verbose=False
+        )
+        self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.scene = StudioScene(self.server)
+        self.panels: dict[int, Any] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._generation = -1
+        self.frames_sent = 0
+        self.train_job_id = ""
+        self._trail_drawn = 0
+        self.plan_drawn = -1
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        studio.access.on_change(self._control_changed)
+        studio.on_notify(self._broadcast_notification)
+
+    @property
+    def port(self) -> int:
+        """The port viser actually bound."""
+        return int(self.server.get_port())
+
+    def start(self) -> None:
+        """Start the UI thread."""
+        self._thread = threading.Thread(target=self._run, name="ui", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the UI thread and the viser server."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.server.stop()
+
+    # ---- clients ---------------------------------------------------------------------------
+    def _connect(self, client: viser.ClientHandle) -> None:
+        from server.studio.ui.panels import ClientPanels
+
+        client.camera.position = (0.85, -0.35, 0.55)
+        client.camera.look_at = (0.0, 0.25, -0.05)
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        panels = ClientPanels(self, client)
+        with self._lock:
+            self.panels[client.client_id] = panels
+        if self.studio.access.open and self.studio.access.holder is None:
+            try:
+                self.studio.take_control(client.client_id)
+            except StudioError:
+                pass
+        panels.refresh_control()
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            panels = self.panels.pop(client.client_id, None)
+        if panels is not None:
+            panels.close()
+        if self.studio.access.holder == client.client_id:
+            self.studio.release_control(client.client_id)
+
+    def _control_changed(self, holder: int | None) -> None:
+        for panels in self._all_panels():
+            panels.refresh_control()
+
+    def _broadcast_notification(self, title: str, body: str, level: str) -> None:
+        color = {"error": "red", "warning": "yellow"}.get(level, "blue")
+        for panels in self._all_panels():
+            panels.client.add_notification(title, body, color=color, auto_close_seconds=6.0)
+
+    def refresh_libraries(self) -> None:
+        """Every browser reloads its session list (after keep, label, delete...)."""
+        for panels in self._all_panels():
+            panels.library.refresh()
+
+    def set_train_job(self, job_id: str) -> None:
+        """Every browser follows this training job."""
+        self.train_job_id = job_id
+
+    def _all_panels(self) -> list[Any]:
+        with self._lock:
+            return list(self.panels.values())
+
+    # ---- the UI thread -----------------------------------------------------------------------
+    def _run(self) -> None:
+        last_tick = -1
+        n = 0
+        period = 1.0 / UI_RATE_HZ
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            snap = self.studio.loop.wait_after(last_tick, timeout_s=0.5)
+            if snap is None or snap.tick == last_tick:
+                continue
+            last_tick = snap.tick
+            n += 1
+            try:
+                self._draw(snap, plots=(n % PLOT_EVERY == 0))
+            except Exception:
+                log.exception("UI update failed")
+            left = period - (time.perf_counter() - t0)
+            if left > 0:
+                self._stop.wait(left)
+
+    def _draw(self, snap: Any, *, plots: bool) -> None:
+        if snap.rig_generation != self._generation:
+            self._generation = snap.rig_generation
+            self.studio.loop.call(self.scene.set_phantom)
+        mask = _mask_of(snap)
+        if plots:  # the shared scene at 10 Hz: every scene change costs each browser a render
+            self.scene.update(snap.obs, mask=mask)
+        self._draw_paths(snap)
+        for panels in self._all_panels():
+            try:
+                panels.update(snap, mask=mask, plots=plots)
+            except Exception:
+                log.exception("panel update failed")
+        self.frames_sent += 1
+
+    def _draw_paths(self, snap: Any) -> None:
+        """The scan's plan (S1 search path and waypoints, enBIP's predicted future path and its
+        spread) whenever the sim thread has read a new one (at most 5 Hz), and the commanded
+        probe path: S1 (blue) and S2 (orange), redrawn about once a second while a scan runs.
+        Both stay after the scan ends."""
+        plan = self.studio.scans.plan
+        if plan.version != self.plan_drawn:
+            self.plan_drawn = plan.version
+            with self.server.atomic():
+                self.scene.set_plan(plan)
+        trail = list(self.studio.scans.trail)
+        if len(trail) == self._trail_drawn or (snap.controller == "scan" and snap.tick % 20):
+            return
+        self._trail_drawn = len(trail)
+        for key, stages, color in (
+            ("s1_path", ("s1", "settle", "approach", "move_above"), (40, 120, 255)),
+            ("s2_path", ("s2",), (255, 140, 0)),
+        ):
+            pts = [p for stage, p in trail if stage in stages]
+            self.scene.set_path(key, np.array(pts) if len(pts) >= 2 else None, color=color)
+
+
+def _mask_of(snap: Any) -> np.ndarray | None:
+    """The mask to overlay: the scan's segmentation when scanning, else the simulator truth."""
+    mask = snap.status.get("mask") if snap.controller == "scan" else None
+    if mask is None:
+        mask = getattr(snap.obs, "liver_mask_truth", None)
+    return None if mask is None else np.asarray(mask)

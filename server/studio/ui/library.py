@@ -1,0 +1,281 @@
+"""Library tab: every session with its metadata; replay on a timeline, trim, label, delete and
+restore, download the MCAP."""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from server.studio.ui.us_view import overlay_mask, set_value
+
+if TYPE_CHECKING:
+    from server.studio.ui.panels import ClientPanels
+
+NONE = "(none)"
+
+
+class LibraryTab:
+    """Session library for one browser."""
+
+    def __init__(self, panels: ClientPanels) -> None:
+        self.p = panels
+        self.studio = panels.studio
+        gui = panels.client.gui
+        act = panels.action
+        guard = panels.guard
+        self.refresh_btn = gui.add_button("Refresh", icon=viser.Icon.REFRESH)
+        self.select = gui.add_dropdown("Session", (NONE,), initial_value=NONE)
+        self.info_md = gui.add_markdown("")
+        self.replay_btn = gui.add_button("Replay", icon=viser.Icon.PLAYER_PLAY)
+        self.timeline = gui.add_slider(
+            "Timeline (s)", min=0.0, max=1.0, step=0.05, initial_value=0.0, disabled=True
+        )
+        self.play_btn = gui.add_button("Play / Pause", icon=viser.Icon.PLAYER_PAUSE, disabled=True)
+        self.live_btn = gui.add_button("Back to live", icon=viser.Icon.BROADCAST, disabled=True)
+        self.label_good = act(gui.add_button("Label good", icon=viser.Icon.THUMB_UP))
+        self.label_bad = act(gui.add_button("Label bad", icon=viser.Icon.THUMB_DOWN))
+        self.trim_start = act(
+            gui.add_number("Trim start (s)", initial_value=0.0, min=0.0, step=0.1)
+        )
+        self.trim_end = act(gui.add_number("Trim end (s)", initial_value=0.0, min=0.0, step=0.1))
+        self.trim_btn = act(gui.add_button("Trim (0/0 = cut idle ends)", icon=viser.Icon.SCISSORS))
+        self.delete_btn = act(
+            gui.add_button("Delete (to trash)", color="red", icon=viser.Icon.TRASH)
+        )
+        self.trash = gui.add_dropdown("Trash", (NONE,), initial_value=NONE)
+        self.restore_btn = act(gui.add_button("Restore", icon=viser.Icon.RESTORE))
+        self.sessions: list[dict[str, Any]] = []
+        self._replay: Any = None
+        self._ghost: Any = None
+        self._index = 0
+        self._playing = False
+        self._lock = threading.Lock()
+        self.refresh()
+
+        @self.refresh_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.refresh()
+
+        @self.select.on_update
+        @guard
+        def _(event: Any) -> None:
+            self._show_info()
+
+        @self.replay_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.start_replay(self.selected())
+
+        @self.timeline.on_update
+        @guard
+        def _(event: Any) -> None:
+            if self._replay is not None and event.client is not None:
+                self._playing = False
+                self._render(self._index_at(self.timeline.value))
+
+        @self.play_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            self._playing = not self._playing
+
+        @self.live_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.stop_replay()
+
+        @self.label_good.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.studio.label_session(self.p.cid, self.selected(), outcome="good")
+            self.p.ui.refresh_libraries()
+
+        @self.label_bad.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.studio.label_session(self.p.cid, self.selected(), outcome="bad")
+            self.p.ui.refresh_libraries()
+
+        @self.trim_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            lo, hi = float(self.trim_start.value), float(self.trim_end.value)
+            if lo == 0.0 and hi == 0.0:
+                self.studio.trim_session(self.p.cid, self.selected())
+            else:
+                self.studio.trim_session(self.p.cid, self.selected(), start_s=lo, end_s=hi)
+            self.p.ui.refresh_libraries()
+
+        @self.delete_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            sid = self.selected()
+            self.stop_replay()
+            self.studio.delete_session(self.p.cid, sid)
+            self.p.client.add_notification("Moved to trash", sid, auto_close_seconds=4.0)
+            self.p.ui.refresh_libraries()
+
+        @self.restore_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            sid = self.trash.value
+            if sid == NONE:
+                return
+            self.studio.restore_session(self.p.cid, sid)
+            self.p.ui.refresh_libraries()
+
+    # ---- listing -----------------------------------------------------------------------------
+    def selected(self) -> str:
+        """The selected session id (raises a notification-worthy error when none)."""
+        from server.studio.errors import BadRequest
+
+        sid = self.select.value
+        if sid == NONE:
+            raise BadRequest("no session selected: record one or pick one in the list")
+        return str(sid)
+
+    def refresh(self) -> None:
+        """Reload the session list and the trash."""
+        try:
+            self.sessions = self.studio.list_sessions()
+            trash = [s["id"] for s in self.studio.list_sessions(trash=True)]
+            problems = self.studio.session_problems()
+        except Exception as exc:
+            self.info_md.content = f"Cannot list sessions: {exc}"
+            return
+        ids = tuple(s["id"] for s in self.sessions) or (NONE,)
+        current = self.select.value
+        self.select.options = ids
+        set_value(self.select, current if current in ids else ids[0])
+        self.trash.options = tuple(trash) or (NONE,)
+        self._show_info()
+        if problems:
+            self.p.client.add_notification(
+                "Some session files were skipped",
+                "\n".join(problems[:3]),
+                color="yellow",
+                auto_close_seconds=8.0,
+            )
+
+    def _show_info(self) -> None:
+        sid = self.select.value
+        entry = next((s for s in self.sessions if s["id"] == sid), None)
+        if entry is None:
+            self.info_md.content = f"{len(self.sessions)} sessions. Record one in the Record tab."
+            return
+        url = f"{self.p.ui.api_url}/api/sessions/{sid}/download"
+        self.info_md.content = (
+            f"{len(self.sessions)} sessions\n\n"
+            f"**{sid}** — {entry['kind']} · {entry['source']} · **{entry['outcome']}**  \n"
+            f"{entry['duration_s']:.1f} s · {entry['ticks']} ticks · "
+            f"{entry['effective_hz']:.1f} Hz · dropped {entry['dropped_ticks']}  \n"
+            f"force mean {entry['force_n_mean']:.1f} N, max {entry['force_n_max']:.1f} N · "
+            f"contact {100 * entry['contact_fraction']:.0f} %"
+            f"{' · recovered' if entry['recovered'] else ''}"
+            f"{' · trimmed' if entry['trimmed'] else ''}  \n"
+            f"placement {entry['placement']} · notes: {entry['notes'] or '—'}  \n"
+            f"[Download MCAP]({url})"
+        )
+
+    # ---- replay ------------------------------------------------------------------------------
+    def start_replay(self, session_id: str) -> None:
+        """Load a session and show it on the timeline (this browser only)."""
+        from viser.extras import ViserUrdf
+
+        from server.studio.ui.scene import load_ur3_model, wxyz_from_matrix
+
+        arrays = self.studio.load_replay(session_id)
+        if arrays.ticks < 1:
+            from server.studio.errors import BadRequest
+
+            raise BadRequest(f"session {session_id} has no ticks to replay")
+        with self._lock:
+            self._replay = arrays
+            if self._ghost is None:
+                root = self.p.client.scene.add_frame(
+                    "/replay", show_axes=False, wxyz=wxyz_from_matrix(np.diag([-1.0, -1.0, 1.0]))
+                )
+                urdf = ViserUrdf(
+                    self.p.client,
+                    load_ur3_model(),
+                    root_node_name="/replay",
+                    mesh_color_override=(0.3, 0.6, 1.0, 0.45),
+                )
+                self._ghost = (root, urdf)
+        pts = arrays.T_base_probe[:, :3, 3]
+        ok = np.all(np.isfinite(pts), axis=1)
+        if ok.sum() >= 2:
+            segs = np.stack([pts[ok][:-1], pts[ok][1:]], axis=1)
+            self.p.client.scene.add_line_segments(
+                "/replay_path", segs, (40, 90, 255), thickness=0.002
+            )
+        duration = float(arrays.t_s[-1] - arrays.t_s[0])
+        self.timeline.max = max(duration, 0.05)
+        set_value(self.timeline, 0.0)
+        for h in (self.timeline, self.play_btn, self.live_btn):
+            h.disabled = False
+        self.p.replaying = True
+        self._playing = True
+        self._render(0)
+
+    def stop_replay(self) -> None:
+        """Back to the live view."""
+        with self._lock:
+            ghost, self._ghost = self._ghost, None
+            self._replay = None
+        if ghost is not None:
+            ghost[1].remove()
+            ghost[0].remove()
+            try:
+                self.p.client.scene.remove_by_name("/replay_path")
+            except Exception:
+                pass
+        self._playing = False
+        self.p.replaying = False
+        for h in (self.timeline, self.play_btn, self.live_btn):
+            h.disabled = True
+
+    def _index_at(self, t_rel: float) -> int:
+        a = self._replay
+        return int(np.clip(np.searchsorted(a.t_s - a.t_s[0], t_rel), 0, a.ticks - 1))
+
+    def _render(self, i: int) -> None:
+        a = self._replay
+        if a is None:
+            return
+        self._index = i
+        if self._ghost is not None and np.all(np.isfinite(a.joint_positions[i])):
+            self._ghost[1].update_cfg(a.joint_positions[i])
+        if a.ultrasound is not None:
+            mask = a.liver_mask[i] if a.liver_mask is not None else None
+            self.p.us_image.image = overlay_mask(a.ultrasound[i], mask)
+        lo = max(0, i - 200)
+        t = a.t_s[lo : i + 1] - a.t_s[0]
+        f = np.nan_to_num(a.wrench_filtered[lo : i + 1, 2])
+        if t.size >= 2:
+            self.p.force_plot.data = (t, f)
+        phase = a.scan_phase[i] if a.scan_phase.size else np.nan
+        self.info_md.content = (
+            self.info_md.content.split("\n\n**Replay")[0]
+            + f"\n\n**Replay** t = {t[-1]:.2f} s / {a.t_s[-1] - a.t_s[0]:.2f} s · "
+            f"F = {f[-1]:.1f} N" + (f" · φ = {phase:.2f}" if np.isfinite(phase) else "")
+        )
+
+    def update(self, snap: Any) -> None:
+        """Advance a playing replay by one tick (UI thread)."""
+        if self._replay is None or not self._playing:
+            return
+        i = self._index + 1
+        if i >= self._replay.ticks:
+            self._playing = False
+            return
+        self._render(i)
+        set_value(self.timeline, float(self._replay.t_s[i] - self._replay.t_s[0]))
+
+    def close(self) -> None:
+        """The browser left."""
+        self._replay = None
+        self._ghost = None

@@ -1,0 +1,175 @@
+"""One browser's panels: control, emergency stop, live ultrasound and force, and the Record,
+Library, Train and Scan tabs. Watchers get the same panels with every action disabled."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from server.studio.ui.library import LibraryTab
+from server.studio.ui.record import RecordTab
+from server.studio.ui.scan import ScanTab
+from server.studio.ui.train import TrainTab
+from server.studio.ui.us_view import overlay_mask
+
+if TYPE_CHECKING:
+    from server.studio.ui.app import StudioUI
+
+FORCE_WINDOW_S = 10.0
+
+
+class ClientPanels:
+    """The GUI of one connected browser.
+
+    Args:
+        ui: the studio UI.
+        client: the browser.
+    """
+
+    def __init__(self, ui: StudioUI, client: viser.ClientHandle) -> None:
+        from server.studio.ui.app import notify_errors
+
+        self.ui = ui
+        self.studio = ui.studio
+        self.client = client
+        self.cid = client.client_id
+        self.guard = notify_errors(client)
+        self.actions: list[Any] = []  # inputs a watcher may not use
+        self._force_t: list[float] = []
+        self._force_f: list[float] = []
+        self.replaying = False
+        gui = client.gui
+        self.control_md = gui.add_markdown("**Control:** …")
+        self.token_in = gui.add_text(
+            "Access token", initial_value="", visible=not self.studio.access.open
+        )
+        self.take_btn = gui.add_button("Take control", icon=viser.Icon.HAND_GRAB)
+        self.release_btn = gui.add_button("Release control", icon=viser.Icon.HAND_OFF)
+        self.estop_btn = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.HAND_STOP)
+        # live view docked left of the 3D scene: the image sits beside the arm
+        self.live_panel = gui.add_panel()
+        with self.live_panel.add_tab("Live", viser.Icon.WAVE_SINE):
+            self.live_md = gui.add_markdown("")
+            self.us_image = gui.add_image(
+                np.zeros((256, 256, 3), np.uint8),
+                label="Ultrasound (green: liver mask)",
+                format="jpeg",
+                jpeg_quality=80,
+            )
+            self.force_plot = gui.add_uplot(
+                (np.zeros(2), np.zeros(2)),
+                ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#d9480f", "width": 2}),
+                title="Contact force",
+                aspect=1.6,
+                scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
+            )
+        self.live_panel.dock_left()
+        self.live_panel.set_width(330)
+        gui.main_panel.dock_right()
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Record", viser.Icon.HAND_FINGER):
+            self.record = RecordTab(self)
+        with tabs.add_tab("Library", viser.Icon.BOOKS):
+            self.library = LibraryTab(self)
+        with tabs.add_tab("Train", viser.Icon.BRAIN):
+            self.train = TrainTab(self)
+        with tabs.add_tab("Scan", viser.Icon.PLAYER_PLAY):
+            self.scan = ScanTab(self)
+        self._last_live = ""
+
+        @self.take_btn.on_click
+        @self.guard
+        def _(event: Any) -> None:
+            token = self.token_in.value or None
+            self.studio.take_control(self.cid, token)
+
+        @self.release_btn.on_click
+        @self.guard
+        def _(event: Any) -> None:
+            self.record.stop_gizmo()
+            self.studio.release_control(self.cid)
+
+        @self.estop_btn.on_click
+        @self.guard
+        def _(event: Any) -> None:
+            self.record.stop_gizmo()
+            self.studio.emergency_stop(self.cid)
+
+    # ---- control -----------------------------------------------------------------------------
+    @property
+    def in_control(self) -> bool:
+        """Whether this browser holds control."""
+        return self.studio.access.holder == self.cid
+
+    def refresh_control(self) -> None:
+        """Show who holds control; enable or disable every action."""
+        holder = self.studio.access.holder
+        if holder == self.cid:
+            text = "**Control:** you hold control"
+        elif holder is None:
+            text = "**Control:** free — take it to act"
+        else:
+            text = f"**Control:** browser {holder} — you are watching (read-only)"
+        self.control_md.content = text
+        mine = self.in_control
+        self.take_btn.visible = not mine
+        self.take_btn.disabled = holder not in (None, self.cid)
+        self.release_btn.visible = mine
+        for handle in self.actions:
+            handle.disabled = not mine
+        if not mine:
+            self.record.stop_gizmo()
+
+    def action(self, handle: Any) -> Any:
+        """Register an input that only the controlling browser may use."""
+        self.actions.append(handle)
+        handle.disabled = not self.in_control
+        return handle
+
+    # ---- live --------------------------------------------------------------------------------
+    def update(self, snap: Any, *, mask: np.ndarray | None, plots: bool) -> None:
+        """Draw one tick (UI thread)."""
+        obs = snap.obs
+        force = float(np.asarray(obs.wrench_filtered)[2])
+        self._force_t.append(float(obs.t_s))
+        self._force_f.append(force)
+        while self._force_t and self._force_t[0] < obs.t_s - FORCE_WINDOW_S:
+            self._force_t.pop(0)
+            self._force_f.pop(0)
+        if not self.replaying:
+            self.us_image.image = overlay_mask(np.asarray(obs.ultrasound), mask)
+            if plots and len(self._force_t) >= 2:
+                self.force_plot.data = (np.array(self._force_t), np.array(self._force_f))
+        live = self._live_text(snap, force)
+        if live != self._last_live:
+            self.live_md.content = live
+            self._last_live = live
+        self.record.update(snap)
+        self.scan.update(snap, plots=plots)
+        self.library.update(snap)
+        self.train.update()
+
+    def _live_text(self, snap: Any, force: float) -> str:
+        s = self.studio
+        mode = s.mode
+        if s.estopped:
+            mode = "**STOPPED** (emergency stop)"
+        contact = "in contact" if snap.obs.in_contact else "no contact"
+        return (
+            f"Mode: {mode} · t = {snap.obs.t_s:.0f} s · {contact} · F = {force:4.1f} N"
+            if math.isfinite(force)
+            else f"Mode: {mode}"
+        )
+
+    def close(self) -> None:
+        """The browser left."""
+        self.record.stop_gizmo(local_only=True)
+        self.library.close()
+
+    def now(self) -> float:
+        """Wall clock (seconds)."""
+        return time.time()

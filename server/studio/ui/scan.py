@@ -1,0 +1,179 @@
+"""Scan tab: model, placement, strategy, breathing; Start / Stop; stage indicator and live plots
+of force, phase, phase velocity and the S1 image-state error; the outcome and report."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import PurePath
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from server.studio.scans import TRUTH_MASKS, ScanOptions
+
+if TYPE_CHECKING:
+    from server.studio.ui.panels import ClientPanels
+
+NEWEST = "newest"
+SEG_OF_MODEL = "the model's (or newest)"
+SEG_TRUTH = "ground truth (simulator)"
+STAGE_NAMES = {
+    "detect": "S1 · detecting markers",
+    "move_above": "S1 · moving above the path",
+    "approach": "S1 · approaching the skin",
+    "settle": "S1 · settling the contact force",
+    "s1": "S1 · initial positioning (search path)",
+    "s2": "S2 · imitation (enBIP)",
+    "retract": "retracting",
+    "done": "done",
+}
+
+
+class ScanTab:
+    """Autonomous scans for one browser."""
+
+    def __init__(self, panels: ClientPanels) -> None:
+        self.p = panels
+        self.studio = panels.studio
+        gui = panels.client.gui
+        act = panels.action
+        guard = panels.guard
+        self.model = act(gui.add_dropdown("Model", (NEWEST,), initial_value=NEWEST))
+        self.placement = act(gui.add_dropdown("Placement", ("A", "B", "custom"), initial_value="A"))
+        self.custom = act(gui.add_text("Custom x_m,y_m,yaw_deg", initial_value="-0.10,0.32,8"))
+        self.strategy = act(gui.add_dropdown("Strategy", ("A", "B", "C", "D"), initial_value="A"))
+        self.seg = act(
+            gui.add_dropdown("Segmentation", (SEG_OF_MODEL, SEG_TRUTH), initial_value=SEG_OF_MODEL)
+        )
+        self.breathing = act(
+            gui.add_number("Breathing (mm)", initial_value=0.0, min=0.0, max=30.0, step=0.5)
+        )
+        self.start_btn = act(
+            gui.add_button("Start scan", color="green", icon=viser.Icon.PLAYER_PLAY)
+        )
+        self.stop_btn = act(gui.add_button("Stop scan", icon=viser.Icon.PLAYER_STOP))
+        self.stage_md = gui.add_markdown("**Stage:** idle")
+        self.phase_plot = gui.add_uplot(
+            (np.zeros(2), np.zeros(2), np.zeros(2)),
+            (
+                {"label": "t (s)"},
+                {"label": "phase φ", "stroke": "#1864ab", "width": 2},
+                {"label": "φ̇ ×20", "stroke": "#e67700"},
+            ),
+            title="Phase and phase velocity",
+            aspect=2.2,
+            scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.05)}},
+        )
+        self.err_plot = gui.add_uplot(
+            (np.zeros(2), np.zeros(2)),
+            ({"label": "t (s)"}, {"label": "‖ξ−ξr‖ (S1)", "stroke": "#5f3dc4", "width": 2}),
+            title="Image-state error",
+            aspect=2.2,
+            scales={"x": {"time": False}},
+        )
+        self.result_md = gui.add_markdown("")
+        self._last_stage = ""
+        self._last_result = ""
+        self.refresh_models()
+
+        @self.start_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            placement = (
+                self.custom.value if self.placement.value == "custom" else self.placement.value
+            )
+            model = "" if self.model.value == NEWEST else self.model.value
+            seg = {SEG_OF_MODEL: "", SEG_TRUTH: TRUTH_MASKS}.get(self.seg.value, self.seg.value)
+            opts = ScanOptions(
+                model=model,
+                placement=placement,
+                strategy=self.strategy.value,
+                breathing_mm=float(self.breathing.value),
+                seg_model=seg,
+            )
+            rec = self.studio.start_scan(self.p.cid, opts)
+            self.p.client.add_notification("Scan started", rec["id"], auto_close_seconds=3.0)
+
+        @self.stop_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            self.studio.stop_scan(self.p.cid)
+
+    def refresh_models(self) -> None:
+        """Reload the model lists (enBIP models; segmentation models)."""
+        try:
+            models = self.studio.list_models()
+        except Exception:
+            models = []
+        ids = [m["id"] for m in models if m["kind"] == "enbip"]
+        current = self.model.value
+        self.model.options = (NEWEST, *ids)
+        self.model.value = current if current in (NEWEST, *ids) else NEWEST
+        segs = (SEG_OF_MODEL, SEG_TRUTH, *(m["id"] for m in models if m["kind"] == "seg"))
+        current = self.seg.value
+        self.seg.options = segs
+        self.seg.value = current if current in segs else SEG_OF_MODEL
+
+    def update(self, snap: Any, *, plots: bool) -> None:
+        """Stage, plots and outcome (UI thread)."""
+        status = self.studio.scans.status()
+        live = status.get("live") or {}
+        if status.get("state") == "running":
+            stage = str(live.get("stage", ""))
+            text = f"**Stage:** {STAGE_NAMES.get(stage, stage or 'starting')}"
+            if live.get("waypoint", -1) >= 0:
+                text += f" · waypoint {live['waypoint']}"
+            phase = live.get("phase")
+            if phase is not None and math.isfinite(phase):
+                text += f" · φ = {phase:.3f}"
+            if live.get("message"):
+                text += f"  \n{live['message']}"
+        elif status.get("state") == "finished":
+            text = f"**Stage:** finished — {status.get('outcome')}"
+        else:
+            text = "**Stage:** idle"
+        if text != self._last_stage:
+            self.stage_md.content = text
+            self._last_stage = text
+        if plots and status.get("state") == "running":
+            self._plot()
+        if status.get("state") == "finished" and status.get("id") != self._last_result:
+            self._last_result = str(status.get("id"))
+            self._show_result(status["id"])
+
+    def _plot(self) -> None:
+        hist = list(self.studio.scans.history)
+        if len(hist) < 2:
+            return
+        t = np.array([h["t_s"] for h in hist])
+        phase = np.array([_nan(h.get("phase")) for h in hist])
+        vel = np.array([_nan(h.get("phase_velocity")) for h in hist]) * 20.0
+        err = np.array([_nan(h.get("xi_error")) for h in hist])
+        self.phase_plot.data = (t, np.nan_to_num(phase), np.nan_to_num(vel))
+        self.err_plot.data = (t, np.nan_to_num(err))
+
+    def _show_result(self, scan_id: str) -> None:
+        try:
+            rec = self.studio.scans.get(scan_id)
+        except Exception as exc:
+            self.result_md.content = f"Cannot read the scan report: {exc}"
+            return
+        report = rec.get("report") or {}
+        body = json.dumps(report, indent=1)[:3000]
+        url = f"{self.p.ui.api_url}/api/scans/{scan_id}"
+        session = PurePath(str(report.get("session") or "")).name.removesuffix(".mcap")
+        replay = f"replay it from the Library (session {session})" if session else "not recorded"
+        self.result_md.content = (
+            f"**Outcome:** {rec.get('outcome')} — {rec.get('message', '')}  \n"
+            f"[scan report JSON]({url}) · {replay}\n\n```json\n{body}\n```"
+        )
+        self.p.library.refresh()
+
+
+def _nan(value: Any) -> float:
+    try:
+        return float(value) if value is not None else math.nan
+    except (TypeError, ValueError):
+        return math.nan

@@ -1,0 +1,139 @@
+"""Train tab: choose sessions and settings, train as a background job with progress and
+cancel; fit diagnostics and the demo mean ±3σ per dimension at the end."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from learner.system_state import SYSTEM_STATE_NAMES
+from server.studio.ui.us_view import set_value
+
+if TYPE_CHECKING:
+    from server.studio.ui.panels import ClientPanels
+
+
+# y = [xi, p, zeta] (Sec. 2.2.1)
+DIMENSIONS = SYSTEM_STATE_NAMES
+
+
+class TrainTab:
+    """Training for one browser."""
+
+    def __init__(self, panels: ClientPanels) -> None:
+        self.p = panels
+        self.studio = panels.studio
+        gui = panels.client.gui
+        act = panels.action
+        guard = panels.guard
+        self.kind = act(gui.add_dropdown("Model", ("enbip", "seg"), initial_value="enbip"))
+        self.sessions_in = act(
+            gui.add_text(
+                "Sessions",
+                initial_value="",
+                hint="comma-separated ids; empty = demos labelled good",
+            )
+        )
+        self.n_basis = act(
+            gui.add_number("Basis functions B", initial_value=15, min=3, max=60, step=1)
+        )
+        self.seg_model = act(
+            gui.add_dropdown("Segmentation network", ("uvmunet", "unet"), initial_value="uvmunet")
+        )
+        self.epochs = act(gui.add_number("Epochs (seg)", initial_value=5, min=1, max=500, step=1))
+        self.train_btn = act(gui.add_button("Train", color="green", icon=viser.Icon.BRAIN))
+        self.cancel_btn = act(gui.add_button("Cancel", icon=viser.Icon.X))
+        self.progress = gui.add_progress_bar(0.0, animated=False)
+        self.status_md = gui.add_markdown("No training job yet.")
+        self.plot = gui.add_uplot(
+            (np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)),
+            (
+                {"label": "phase"},
+                {"label": "-3σ", "stroke": "#74c0fc"},
+                {"label": "mean", "stroke": "#1864ab", "width": 2},
+                {"label": "+3σ", "stroke": "#74c0fc"},
+            ),
+            title="Demo mean ±3σ",
+            aspect=2.0,
+            visible=False,
+            scales={"x": {"time": False}},
+        )
+        self.dim = gui.add_dropdown(
+            "Plot dimension", DIMENSIONS, initial_value=DIMENSIONS[0], visible=False
+        )
+        self.job_id = ""
+        self._last = ""
+        self._fit: dict[str, Any] | None = None
+
+        @self.dim.on_update
+        def _(event: Any) -> None:
+            if self._fit is not None:
+                self._plot_fit({"fit_plot": self._fit})
+
+        @self.train_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            ids = [s.strip() for s in self.sessions_in.value.split(",") if s.strip()]
+            request = {
+                "kind": self.kind.value,
+                "sessions": ids,
+                "n_basis": int(self.n_basis.value),
+                "seg_model": self.seg_model.value,
+                "epochs": int(self.epochs.value),
+            }
+            job = self.studio.train(self.p.cid, request)
+            self.job_id = job.id
+            self.p.ui.set_train_job(job.id)
+
+        @self.cancel_btn.on_click
+        @guard
+        def _(event: Any) -> None:
+            if self.job_id:
+                self.studio.cancel_job(self.p.cid, self.job_id)
+
+    def update(self) -> None:
+        """Show the newest job's progress (UI thread)."""
+        job_id = self.p.ui.train_job_id or self.job_id
+        if not job_id:
+            return
+        try:
+            job = self.studio.jobs.get(job_id)
+        except Exception:
+            return
+        d = job.to_dict()
+        text = f"**{d['title']}** — {d['state']} {100 * d['progress']:.0f} % {d['message']}"
+        if d["error"]:
+            text += f"\n\nError: {d['error']}"
+        result = d.get("result")
+        if d["state"] == "done" and isinstance(result, dict):
+            shown = {k: v for k, v in result.items() if isinstance(v, int | float | str)}
+            text += "\n\n" + "  \n".join(f"{k}: {v}" for k, v in list(shown.items())[:12])
+        if text == self._last:
+            return
+        self._last = text
+        self.status_md.content = text
+        set_value(self.progress, 100.0 * d["progress"])
+        if d["state"] == "done" and isinstance(result, dict):
+            self._plot_fit(result)
+            self.p.scan.refresh_models()
+
+    def _plot_fit(self, result: dict[str, Any]) -> None:
+        """Demo mean ±3σ of one dimension, when the trainer returns it (paper Fig. 7)."""
+        fit = result.get("fit_plot") or result.get("mean_std")
+        if not isinstance(fit, dict):
+            return
+        try:
+            phase = np.asarray(fit["phase"], float)
+            mean = np.asarray(fit["mean"], float)
+            std = np.asarray(fit["std"], float)
+            k = DIMENSIONS.index(self.dim.value) if mean.ndim == 2 else 0
+            m = mean if mean.ndim == 1 else mean[:, k]
+            s = std if std.ndim == 1 else std[:, k]
+        except (KeyError, ValueError, TypeError):
+            return
+        self.plot.data = (phase, m - 3 * s, m, m + 3 * s)
+        self.plot.visible = True
+        self.dim.visible = True
+        self._fit = fit
