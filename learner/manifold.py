@@ -8,6 +8,10 @@ Sign convention: q and -q are the same rotation. Every function that maps to the
 first puts the relative quaternion ``q * conj(q_ref)`` on the hemisphere ``w >= 0``, so
 ``log_map(q, q_ref) == log_map(-q, q_ref)`` and ``|log_map| <= pi/2`` (half the rotation angle, as
 in Eq. 2). All functions accept batches: quaternions are ``(..., 4)``, tangent vectors ``(..., 3)``.
+
+The paper's tangent vector is half the rotation vector: ``quat_log(q) = rotvec(q) / 2`` and
+``quat_exp(v)`` is the rotation by ``2 v``. Conversions to and from rotation matrices are
+:mod:`learner.rotations`' (re-exported here), so there is one of each.
 """
 
 from __future__ import annotations
@@ -15,15 +19,17 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from learner.errors import LearnerError
+from learner.rotations import QuaternionError, matrix_from_quat, quat_from_matrix
+
+__all__ = [
+    "IDENTITY_QUAT", "QuaternionError", "angular_distance", "exp_map", "log_map",
+    "matrix_from_quat", "quat_canonical", "quat_conjugate", "quat_exp", "quat_from_matrix",
+    "quat_log", "quat_multiply", "quat_normalize", "riemannian_mean",
+]  # fmt: skip
 
 FloatArray = NDArray[np.float64]
 
 IDENTITY_QUAT: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
-
-
-class QuaternionError(LearnerError, ValueError):
-    """A malformed quaternion, tangent vector or rotation matrix."""
 
 
 def _as_quat(q: ArrayLike, name: str = "q") -> FloatArray:
@@ -168,49 +174,3 @@ def angular_distance(q: ArrayLike, q_ref: ArrayLike, *, double_cover: bool = Fal
     if double_cover:
         return 2.0 * np.arctan2(norm_u, w)
     return 2.0 * np.arctan2(norm_u, np.abs(w))
-
-
-def matrix_from_quat(q: ArrayLike) -> FloatArray:
-    """Rotation matrices ``(..., 3, 3)`` from quaternions ``(..., 4)`` (normalised first)."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
-
-
-def quat_from_matrix(R: ArrayLike) -> FloatArray:
-    """Canonical (``w >= 0``) quaternions ``(..., 4)`` from rotation matrices ``(..., 3, 3)``.
-
-    Uses the largest-diagonal branch (Shepperd's method) for accuracy at every angle; raises if a
-    matrix is far from orthonormal (``‖RᵀR - I‖ > 1e-6``) or has determinant -1.
-    """
-    m = np.asarray(R, dtype=float)
-    if m.ndim < 2 or m.shape[-2:] != (3, 3):
-        raise QuaternionError(f"rotation matrix must have shape (..., 3, 3), got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise QuaternionError("rotation matrix contains NaN or inf")
-    ortho = np.abs(np.swapaxes(m, -1, -2) @ m - np.eye(3)).max(initial=0.0)
-    if ortho > 1e-6 or np.any(np.linalg.det(m) < 0):
-        raise QuaternionError("not a rotation matrix (not orthonormal or determinant -1)")
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # Four algebraically equal forms (each scaled by 4·component); pick the best conditioned.
-    candidates = np.stack(
-        [
-            np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-            np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-            np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-            np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-        ],
-        axis=-2,
-    )  # (..., 4, 4): row k is 4·q_k·q
-    best = np.argmax(np.stack([m00 + m11 + m22, m00, m11, m22], -1), axis=-1)
-    out = np.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
-    out = out / np.linalg.norm(out, axis=-1, keepdims=True)
-    return quat_canonical(out)

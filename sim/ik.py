@@ -40,9 +40,9 @@ class IKConfig:
 
 def so3_log(R: np.ndarray) -> np.ndarray:
     """(3,) rotation vector of a rotation matrix (axis * angle), robust near 0 and pi."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = math.acos(cos)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
+    # atan2(sin, cos), not acos(cos): acos is ill-conditioned near 0 and near pi
+    angle = math.atan2(0.5 * float(np.linalg.norm(v)), (float(np.trace(R)) - 1.0) / 2.0)
     if angle < 1e-7:
         return v / 2.0
     if angle > math.pi - 1e-4:

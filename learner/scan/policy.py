@@ -38,6 +38,7 @@ from learner.frames import invert_pose
 from learner.image_state import NOT_VISIBLE, image_state
 from learner.manifold import quat_from_matrix
 from learner.rig import Rig, RigObservation
+from learner.rotations import angle_between_rad
 from learner.scan.outcome import Outcome, ScanResult, Stage, TickReport
 from learner.scan.s1 import (
     Landmarks,
@@ -589,8 +590,7 @@ class ScanPolicy:
 
 
 def _angle(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    R = T_a[:3, :3].T @ T_b[:3, :3]
-    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(angle_between_rad(T_a[:3, :3], T_b[:3, :3]))
 
 
 def run_policy(

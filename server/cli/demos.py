@@ -10,7 +10,7 @@ from typing import Any
 
 from server.errors import InvalidArgument, ServerError
 from server.sessions.library import SessionLibrary, check_session
-from server.sessions.schema import Outcome
+from server.sessions.record import Outcome
 
 HELP = "record the scripted demo library and curate sessions (list, check, trash, trim, label)"
 
@@ -39,7 +39,7 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-camera", action="store_true", help="skip the RGB-D frame at the start")
     p.set_defaults(func=_generate)
 
-    p = add("list", "list sessions with metadata and quality figures (salvages leftovers first)")
+    p = add("list", "list sessions with metadata and quality figures (reads only)")
     p.add_argument("--trash", action="store_true", help="list the trash instead")
     p.set_defaults(func=_list)
 
@@ -72,14 +72,10 @@ def _print(args: argparse.Namespace, obj: Any, text: str) -> None:
     print(json.dumps(obj) if args.json else text)
 
 
-def _library(args: argparse.Namespace) -> SessionLibrary:
-    lib = SessionLibrary(args.data)
-    for entry in lib.salvaged:
-        print(
-            f"recovered interrupted recording {entry.path} ({entry.info.ticks} ticks)",
-            file=sys.stderr,
-        )
-    return lib
+def salvage_sessions(data: Path) -> None:
+    """Recover recordings cut short by a crash; verbs that record call it once as they start."""
+    for line in SessionLibrary(data).salvage().lines():
+        print(line, file=sys.stderr)
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -93,6 +89,7 @@ def _generate(args: argparse.Namespace) -> int:
         parse_placement(args.placement)
     except ValueError as exc:
         raise InvalidArgument(str(exc)) from None
+    salvage_sessions(args.data)
     with tqdm(total=args.count, desc="demos", unit="demo", file=sys.stderr) as bar:
         try:
             report = generate_demos(
@@ -129,9 +126,15 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _list(args: argparse.Namespace) -> int:
-    listing = _library(args).list(trash=args.trash)
+    listing = SessionLibrary(args.data).list(trash=args.trash)
     for problem in listing.problems:
         print(f"skipped {problem}", file=sys.stderr)
+    for part in listing.unfinished:
+        print(
+            f"unfinished {part}: being recorded, or cut short and recovered when the studio or "
+            "`liverscan demos generate` next starts",
+            file=sys.stderr,
+        )
     rows = [e.to_json() for e in listing.sessions]
     if args.json:
         print(json.dumps(rows))
@@ -174,7 +177,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _each(args: argparse.Namespace, op: str) -> int:
-    lib = SessionLibrary(args.data, salvage=False)
+    lib = SessionLibrary(args.data)
     done = []
     for sid in args.ids:
         try:
@@ -198,7 +201,7 @@ def _restore(args: argparse.Namespace) -> int:
 
 
 def _trim(args: argparse.Namespace) -> int:
-    lib = SessionLibrary(args.data, salvage=False)
+    lib = SessionLibrary(args.data)
     try:
         before = lib.load(args.id).info
         entry = lib.trim(args.id, start_s=args.start, end_s=args.end)
@@ -214,7 +217,7 @@ def _trim(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
-    lib = SessionLibrary(args.data, salvage=False)
+    lib = SessionLibrary(args.data)
     try:
         entry = lib.label(args.id, args.outcome, notes=args.notes)
     except ServerError as exc:

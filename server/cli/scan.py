@@ -48,10 +48,13 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from server.cli.demos import salvage_sessions
     from server.errors import ServerError
     from server.pipelines.scan_runner import run_scan
     from sim.errors import SimError
 
+    if not args.no_record:
+        salvage_sessions(args.data)
     try:
         report = run_scan(
             args.data,

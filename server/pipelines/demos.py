@@ -21,15 +21,15 @@ from typing import Any
 import numpy as np
 
 from server.errors import InvalidArgument
-from server.sessions.library import Problem, SessionArrays, iter_sessions
-from server.sessions.recorder import CameraFrame, Finished, Recorder
-from server.sessions.schema import (
+from server.sessions import (
     RATE_HZ,
     LandmarkSource,
     Outcome,
     SessionKind,
     SessionSource,
 )
+from server.sessions.library import Problem, SessionArrays, iter_sessions
+from server.sessions.recorder import CameraFrame, Finished, Recorder
 
 APPROACH_CLEARANCE_M = 0.04  # start the approach this far above the first pose, along -z_probe
 CONTACT_FORCE_N = 14.0  # admittance target (paper Sec. 3.1)

@@ -258,10 +258,15 @@ def _clean(v: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    import sys
+
     from server.errors import ServerError
+    from server.sessions.library import SessionLibrary
     from sim.errors import SimError
 
     progress = None if args.json else (lambda m: print(m, flush=True))
+    for line in SessionLibrary(args.data).salvage().lines():  # once, before the scans record
+        print(line, file=sys.stderr)
     try:
         report = evaluate(
             args.data,

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from learner.enbip import EnBIP
-from learner.manifold import quat_from_matrix
+from learner.rotations import pose_error, quat_from_matrix
 from learner.scan import (
     HandEyeCalibration,
     MarkerSpec,
@@ -161,13 +161,6 @@ def load_segmenter(
 
 def calibration_path(data_root: Path) -> Path:
     return Path(data_root) / "calibration" / CALIBRATION_FILE
-
-
-def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """(translation mm, rotation deg) between two poses."""
-    dp = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])) * 1e3
-    c = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
-    return dp, math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
 
 
 def run_calibration(rig: Any, *, seed: int = 0, n_poses: int = 30) -> HandEyeCalibration:
@@ -356,15 +349,15 @@ def run_scan(
     Raises:
         ScanSetupError: a missing model; PlacementError for a bad placement.
     """
-    from server.sessions.recorder import CameraFrame, Recorder
-    from server.sessions.schema import (
+    from server.sessions import (
         LandmarkSource,
         MaskSource,
         ScanState,
         SessionKind,
         SessionSource,
     )
-    from server.sessions.schema import Outcome as SessionOutcome
+    from server.sessions import Outcome as SessionOutcome
+    from server.sessions.recorder import CameraFrame, Recorder
     from sim.rig import SimRig
 
     try:

@@ -1,2 +1,40 @@
-"""Sessions on disk: the MCAP format (topics, schemas, codecs, session record), the crash-safe
-recorder, the reader and the library of stored sessions."""
+"""Sessions on disk: the MCAP format (topics and schemas, message codecs, the session record),
+the crash-safe recorder, the reader, salvage and the library of stored sessions."""
+
+from server.sessions.codecs import ScanState
+from server.sessions.library import Listing, Salvage, SessionLibrary
+from server.sessions.reader import (
+    Problem,
+    SessionArrays,
+    check_session,
+    iter_sessions,
+    load_session,
+    read_info,
+)
+from server.sessions.record import (
+    LandmarkSource,
+    MaskSource,
+    Outcome,
+    SessionEntry,
+    SessionInfo,
+    SessionKind,
+    SessionSource,
+)
+from server.sessions.recorder import (
+    PART_SUFFIX,
+    CameraFrame,
+    Finished,
+    Recorder,
+    TickSample,
+    new_session_id,
+)
+from server.sessions.salvage import salvage_part
+from server.sessions.schema import RATE_HZ, SCHEMA_VERSION, Frame, Topic
+
+__all__ = [
+    "PART_SUFFIX", "RATE_HZ", "SCHEMA_VERSION", "CameraFrame", "Finished", "Frame",
+    "LandmarkSource", "Listing", "MaskSource", "Outcome", "Problem", "Recorder", "Salvage",
+    "ScanState", "SessionArrays", "SessionEntry", "SessionInfo", "SessionKind", "SessionLibrary",
+    "SessionSource", "TickSample", "Topic", "check_session", "iter_sessions", "load_session",
+    "new_session_id", "read_info", "salvage_part",
+]  # fmt: skip

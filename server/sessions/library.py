@@ -1,246 +1,96 @@
-"""The session library on disk: salvage, list, load, check, delete/restore, trim, label (issue 6).
+"""The session library on disk: list, find, load, delete/restore, trim, label, and salvage.
 
-Layout: ``<data>/sessions/<id>.mcap`` with a sidecar ``<id>.json`` (metadata mirror, for fast
-listing), ``<data>/trash/`` for soft-deleted sessions. Opening a :class:`SessionLibrary` first
-salvages every leftover ``.mcap.part`` (a recording cut short by a crash) into a valid indexed
-file marked ``recovered``: a non-seeking read yields every complete chunk of the truncated file.
-Bad files never raise out of a listing; they are reported with the file name and the reason.
+Layout (owned by `server.dataroot.DataRoot`): ``<data>/sessions/<id>.mcap`` with a sidecar
+``<id>.json`` (metadata mirror, for fast listing), ``<data>/trash/`` for soft-deleted sessions.
+Reading is free of side effects: constructing a :class:`SessionLibrary` and listing it move no file
+(a stale sidecar is rewritten, being a cache of the file's own record). Leftover ``.mcap.part``
+files (recordings cut short by a crash) are turned into sessions only by
+:meth:`SessionLibrary.salvage`, which the writers call once when they start: the studio, and the
+command-line verbs that record. Bad files never raise out of a listing; they are reported with the
+file name and the reason.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import os
 import shutil
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
 
+from server.dataroot import DataRoot
 from server.errors import InvalidArgument, InvalidSession, ServerError, SessionNotFound
-from server.sessions import schema as ss
+from server.sessions import record, schema
 from server.sessions.reader import (
     Problem,
     SessionArrays,
     check_session,
-    decode_message,
-    info_from_reader,
     iter_sessions,
     load_session,
-    open_reader,
     read_info,
 )
-from server.sessions.recorder import PART_SUFFIX, SESSIONS_DIR
-from server.sessions.schema import Outcome, SessionInfo, Topic
+from server.sessions.record import Outcome, SessionEntry
+from server.sessions.recorder import PART_SUFFIX
+from server.sessions.salvage import quality_from_messages, read_all, salvage_part, write_indexed
+from server.sessions.schema import Topic
 
 __all__ = [
-    "TRASH_DIR", "Listing", "Problem", "SessionArrays", "SessionEntry", "SessionLibrary",
+    "Listing", "Problem", "Salvage", "SessionArrays", "SessionEntry", "SessionLibrary",
     "check_session", "iter_sessions", "load_session", "read_info", "salvage_part",
 ]  # fmt: skip
-
-TRASH_DIR = "trash"
-
-
-@dataclass(frozen=True)
-class SessionEntry:
-    """One listed session."""
-
-    path: Path
-    info: SessionInfo
-
-    @property
-    def id(self) -> str:
-        return self.info.id
-
-    def to_json(self) -> dict[str, Any]:
-        """The `demos list --json` object: the issue's keys first, then useful extras."""
-        i = self.info
-        return {
-            "id": i.id,
-            "path": str(self.path),
-            "kind": str(i.kind),
-            "source": str(i.source),
-            "outcome": str(i.outcome),
-            "duration_s": i.duration_s,
-            "ticks": i.ticks,
-            "dropped_ticks": i.dropped_ticks,
-            "recovered": i.recovered,
-            "effective_hz": i.effective_hz,
-            "placement": i.placement,
-            "operator": i.operator,
-            "notes": i.notes,
-            "started_at": i.started_at,
-            "trimmed": i.trimmed,
-            "force_n_mean": i.force_n_mean,
-            "force_n_max": i.force_n_max,
-            "contact_fraction": i.contact_fraction,
-        }
 
 
 @dataclass(frozen=True)
 class Listing:
+    """The sessions of one folder, the files that could not be read, and the unfinished ones.
+
+    `unfinished` are the ``.mcap.part`` files: a recording in progress, or one cut short that
+    :meth:`SessionLibrary.salvage` recovers.
+    """
+
     sessions: tuple[SessionEntry, ...]
     problems: tuple[Problem, ...]
-    salvaged: tuple[SessionEntry, ...] = ()
+    unfinished: tuple[Path, ...] = ()
 
 
-# ---- reading ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Salvage:
+    """What :meth:`SessionLibrary.salvage` did: sessions recovered, leftovers it could not use."""
 
+    recovered: tuple[SessionEntry, ...] = ()
+    problems: tuple[Problem, ...] = ()
 
-# ---- writing (salvage, trim, label) -----------------------------------------------------------
-
-
-def _write_mcap(
-    dst: Path,
-    schemas: Iterable[Schema],
-    channels: Iterable[Channel],
-    messages: Iterable[Message],
-    info: SessionInfo,
-) -> None:
-    """Write an indexed MCAP atomically (via ``dst.tmp``) with a chunk per second of data."""
-    tmp = dst.with_name(dst.name + ".tmp")
-    with open(tmp, "wb") as f:
-        w = Writer(f, chunk_size=64 * 2**20, compression=CompressionType.ZSTD)
-        w.start(profile=ss.PROFILE, library=ss.LIBRARY)
-        schema_ids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas}
-        channel_ids = {
-            c.id: w.register_channel(
-                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
-            )
-            for c in channels
-        }
-        chunk_start: int | None = None
-        for m in messages:
-            if m.channel_id not in channel_ids:
-                continue
-            if chunk_start is None:
-                chunk_start = m.log_time
-            elif m.log_time - chunk_start >= 1_000_000_000:
-                w.flush()
-                chunk_start = m.log_time
-            w.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.add_metadata(ss.METADATA_SESSION, info.to_metadata())
-        w.finish()
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, dst)
-    ss.write_sidecar(dst, info)
-
-
-def _quality(
-    info: SessionInfo, channels: dict[int, Channel], messages: list[Message]
-) -> SessionInfo:
-    """Recompute ticks, duration, rate, dropped ticks and force figures from the messages."""
-    by_time: dict[int, dict[str, dict[str, Any]]] = {}
-    want = {Topic.TICK, Topic.CONTACT, Topic.WRENCH_FILTERED}
-    for m in messages:
-        topic = channels[m.channel_id].topic
-        if topic in want:
-            by_time.setdefault(m.log_time, {})[topic] = decode_message(m)
-    q = ss.QualityStats(info.rate_hz)
-    dropped = 0
-    for t in sorted(by_time):
-        rec = by_time[t]
-        if Topic.TICK not in rec:
-            continue
-        tick = rec[Topic.TICK]
-        dropped = int(tick.get("dropped", dropped))
-        w = rec.get(Topic.WRENCH_FILTERED)
-        wf = None if w is None else ss.floats([w["force"][k] for k in "xyz"])
-        q.add(float(tick["t_s"]), bool(rec.get(Topic.CONTACT, {}).get("in_contact")), wf)
-    return info.with_(dropped_ticks=dropped, **q.summary())
-
-
-def _read_all(p: Path) -> tuple[list[Schema], dict[int, Channel], list[Message], SessionInfo]:
-    with open(p, "rb") as f:
-        reader = open_reader(p, f)
-        info = info_from_reader(p, reader)
-        summary = reader.get_summary()
-        assert summary is not None
-        messages = [m for _, _, m in reader.iter_messages(log_time_order=True)]
-        return list(summary.schemas.values()), dict(summary.channels), messages, info
-
-
-def salvage_part(part: str | Path) -> SessionEntry | None:
-    """Turn a leftover ``NAME.mcap.part`` into a valid, indexed ``NAME.mcap`` marked recovered.
-
-    Every complete chunk (CRC checked) is kept; the torn tail is dropped. Returns None when the
-    file is still being recorded (its lock is held).
-
-    Raises:
-        InvalidSession: nothing could be recovered (no header or no session metadata).
-    """
-    p = Path(part)
-    with open(p, "rb") as f:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return None  # a live recording
-        schemas: list[Schema] = []
-        channels: dict[int, Channel] = {}
-        messages: list[Message] = []
-        start: dict[str, str] | None = None
-        try:
-            for record in StreamReader(f, emit_chunks=True).records:
-                inner = (
-                    breakup_chunk(record, validate_crc=True)
-                    if isinstance(record, Chunk)
-                    else [record]
-                )
-                for r in inner:
-                    if isinstance(r, Schema):
-                        schemas.append(r)
-                    elif isinstance(r, Channel):
-                        channels[r.id] = r
-                    elif isinstance(r, Message) and r.channel_id in channels:
-                        messages.append(r)
-                    elif isinstance(r, Metadata) and r.name in (
-                        ss.METADATA_START,
-                        ss.METADATA_SESSION,
-                    ):
-                        start = dict(r.metadata)
-        except Exception:  # the torn tail of a crashed recording: keep what came before
-            pass
-    if start is None:
-        raise InvalidSession(f"{p}: nothing recoverable (no session metadata before the cut)")
-    info = _quality(SessionInfo.from_metadata(start), channels, messages)
-    info = info.with_(recovered=True)
-    dst = p.with_name(p.name.removesuffix(PART_SUFFIX) + ".mcap")
-    _write_mcap(dst, schemas, channels.values(), messages, info)
-    p.unlink()
-    return SessionEntry(dst, info)
-
-
-# ---- the library ------------------------------------------------------------------------------
+    def lines(self) -> list[str]:
+        """One line per recovered session or unusable leftover, for a log or a terminal."""
+        return [
+            f"recovered interrupted recording {e.path} ({e.info.ticks} ticks)"
+            for e in self.recovered
+        ] + [f"could not recover {p}" for p in self.problems]
 
 
 class SessionLibrary:
-    """The sessions under one data root; opening it salvages leftover ``.part`` files.
+    """The sessions under one data root. Constructing and listing it change nothing on disk.
 
     Args:
         data_root: the data folder (``recordings/`` by default on the command line).
-        salvage: salvage leftovers now (True everywhere but in tests of salvage itself).
     """
 
-    def __init__(self, data_root: str | Path, *, salvage: bool = True) -> None:
-        self.root = Path(data_root)
-        self.sessions_dir = self.root / SESSIONS_DIR
-        self.trash_dir = self.root / TRASH_DIR
-        self.salvaged: tuple[SessionEntry, ...] = ()
+    def __init__(self, data_root: str | Path | DataRoot) -> None:
+        self.root = data_root if isinstance(data_root, DataRoot) else DataRoot(data_root)
+        self.sessions_dir = self.root.sessions
+        self.trash_dir = self.root.trash
         self.salvage_problems: tuple[Problem, ...] = ()
-        if salvage:
-            self.salvage_leftovers()
 
-    def salvage_leftovers(self) -> tuple[SessionEntry, ...]:
-        """Salvage every ``.part`` not being recorded; unrecoverable ones go to the trash."""
+    def salvage(self) -> Salvage:
+        """Recover every leftover ``.part`` not being recorded; unrecoverable ones go to the trash.
+
+        Writers call this once at start-up. Also removes ``*.mcap.tmp`` files, rewrites cut
+        short (their original is intact). The problems are also reported by later listings of
+        this library object.
+        """
         done, problems = [], []
-        for tmp in self.sessions_dir.glob("*.mcap.tmp"):  # a rewrite cut short; original intact
+        for tmp in self.sessions_dir.glob("*.mcap.tmp"):
             with contextlib.suppress(OSError):
                 tmp.unlink()
         for part in sorted(self.sessions_dir.glob(f"*{PART_SUFFIX}")):
@@ -252,20 +102,20 @@ class SessionLibrary:
                 continue
             if entry is not None:
                 done.append(entry)
-        self.salvaged = tuple(done)
         self.salvage_problems = tuple(problems)
-        return self.salvaged
+        return Salvage(tuple(done), self.salvage_problems)
 
     def list(self, *, trash: bool = False) -> Listing:
         """Every session with its metadata, newest id last; bad files are reported, not raised."""
         folder = self.trash_dir if trash else self.sessions_dir
-        entries, problems = [], list(self.salvage_problems)
+        entries, problems = [], [] if trash else list(self.salvage_problems)
         for path in sorted(folder.glob("*.mcap")):
             try:
                 entries.append(SessionEntry(path, read_info(path)))
             except InvalidSession as exc:
                 problems.append(Problem(path, str(exc).removeprefix(f"{path}: ")))
-        return Listing(tuple(entries), tuple(problems), self.salvaged)
+        unfinished = () if trash else tuple(sorted(folder.glob(f"*{PART_SUFFIX}")))
+        return Listing(tuple(entries), tuple(problems), unfinished)
 
     def find(self, session_id: str, *, trash: bool = False) -> Path:
         """The file of a session id (or a path to one).
@@ -317,9 +167,9 @@ class SessionLibrary:
                 f"unknown outcome {outcome!r}: use one of {', '.join(map(str, Outcome))}"
             ) from None
         path = self.find(session_id)
-        schemas, channels, messages, info = _read_all(path)
+        schemas, channels, messages, info = read_all(path)
         info = info.with_(outcome=new_outcome, notes=info.notes if notes is None else notes)
-        _write_mcap(path, schemas, channels.values(), messages, info)
+        write_indexed(path, schemas, channels.values(), messages, info)
         return SessionEntry(path, info)
 
     def trim(
@@ -352,16 +202,16 @@ class SessionLibrary:
                 f"trimming {session_id!r} to [{lo:.2f}, {hi:.2f}] s leaves no ticks (it lasts "
                 f"{t[-1]:.2f} s)"
             )
-        schemas, channels, messages, info = _read_all(path)
+        schemas, channels, messages, info = read_all(path)
         tick_ch = {cid for cid, c in channels.items() if c.topic == Topic.TICK}
         tick_times = [m.log_time for m in messages if m.channel_id in tick_ch]
         kept = np.flatnonzero(keep)
         t_lo, t_hi = tick_times[kept[0]], tick_times[kept[-1]]
-        static = {cid for cid, c in channels.items() if c.topic in ss.STATIC_TOPICS}
+        static = {cid for cid, c in channels.items() if c.topic in schema.STATIC_TOPICS}
         out = [m for m in messages if m.channel_id in static or t_lo <= m.log_time <= t_hi]
-        info = _quality(info, channels, out).with_(trimmed=True)
+        info = quality_from_messages(info, channels, out).with_(trimmed=True)
         self._to_trash(path, copy=True)  # the untrimmed original stays restorable
-        _write_mcap(path, schemas, channels.values(), out, info)
+        write_indexed(path, schemas, channels.values(), out, info)
         return SessionEntry(path, info)
 
     def _to_trash(self, path: Path, *, copy: bool = False) -> Path:
@@ -378,9 +228,9 @@ class SessionLibrary:
 def _move_with_sidecar(src: Path, dst: Path, *, copy: bool = False) -> None:
     op = shutil.copy2 if copy else shutil.move
     op(src, dst)
-    side = ss.sidecar_path(src)
+    side = record.sidecar_path(src)
     if src.suffix == ".mcap" and side.exists():
-        op(side, ss.sidecar_path(dst))
+        op(side, record.sidecar_path(dst))
 
 
 def _active_span(a: SessionArrays, idle_speed_m_s: float, margin_s: float) -> tuple[float, float]:

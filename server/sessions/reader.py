@@ -1,4 +1,4 @@
-"""Reading session files: quick metadata, whole sessions as arrays, full checks (issue 6).
+"""Reading session files: quick metadata, whole sessions as arrays, full checks.
 
 Nothing here raises anything but `InvalidSession` for a bad file, and every message names the
 file and the reason, so a listing or a training run can report it and go on.
@@ -19,11 +19,12 @@ from mcap.reader import SeekingReader
 from mcap.records import Message
 
 from server.errors import InvalidSession
-from server.sessions import schema as ss
+from server.sessions import codecs, record, schema
+from server.sessions.record import SessionInfo
 from server.sessions.recorder import PART_SUFFIX
-from server.sessions.schema import SessionInfo, Topic
+from server.sessions.schema import Topic
 
-_TICK_TOPICS = frozenset(set(Topic) - set(ss.STATIC_TOPICS))
+_TICK_TOPICS = frozenset(set(Topic) - set(schema.STATIC_TOPICS))
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,8 @@ def open_reader(path: Path, f: Any) -> SeekingReader:
     except Exception as exc:
         raise InvalidSession(
             f"{path}: truncated or unfinished MCAP file ({type(exc).__name__}); an interrupted "
-            "recording is named .mcap.part and salvaged automatically"
+            "recording is named .mcap.part and recovered when the studio or a recording command "
+            "next starts"
         ) from None
     return reader
 
@@ -97,13 +99,13 @@ def info_from_reader(path: Path, reader: SeekingReader) -> SessionInfo:
         library = reader.get_header().library
     except Exception as exc:
         raise InvalidSession(f"{path}: unreadable metadata ({exc})") from None
-    if ss.METADATA_SESSION not in found:
+    if schema.METADATA_SESSION not in found:
         raise InvalidSession(
-            f"{path}: not a LiverScan session (no {ss.METADATA_SESSION!r} metadata record; "
+            f"{path}: not a LiverScan session (no {schema.METADATA_SESSION!r} metadata record; "
             f"written by {library or 'an unknown program'!r})"
         )
     try:
-        return SessionInfo.from_metadata(found[ss.METADATA_SESSION])
+        return SessionInfo.from_metadata(found[schema.METADATA_SESSION])
     except InvalidSession as exc:
         raise InvalidSession(f"{path}: {exc}") from None
 
@@ -118,7 +120,7 @@ def read_info(path: str | Path, *, use_sidecar: bool = True) -> SessionInfo:
         InvalidSession: the file is not a readable, non-empty LiverScan session.
     """
     p = Path(path)
-    info = ss.read_sidecar(p) if use_sidecar else None
+    info = record.read_sidecar(p) if use_sidecar else None
     if info is None:
         try:
             with open(p, "rb") as f:
@@ -130,13 +132,13 @@ def read_info(path: str | Path, *, use_sidecar: bool = True) -> SessionInfo:
                 have = {c.topic for cid, c in summary.channels.items() if counts.get(cid, 0) > 0}
         except OSError as exc:
             raise InvalidSession(f"{p}: cannot read ({exc.strerror})") from None
-        missing = [str(t) for t in ss.REQUIRED_TOPICS if str(t) not in have]
+        missing = [str(t) for t in schema.REQUIRED_TOPICS if str(t) not in have]
         if missing and info.ticks > 0:
             raise InvalidSession(
                 f"{p}: no {', '.join(missing)} messages; was it recorded with an older version?"
             )
         with contextlib.suppress(OSError):
-            ss.write_sidecar(p, info)
+            record.write_sidecar(p, info)
     if info.ticks <= 0:
         raise InvalidSession(f"{p}: zero-length session (no ticks recorded)")
     return info
@@ -167,7 +169,7 @@ def load_session(path: str | Path, *, frames: bool = False) -> SessionArrays:
         raise
     except Exception as exc:
         raise InvalidSession(f"{p}: corrupt MCAP data ({type(exc).__name__}: {exc})") from None
-    for topic in ss.REQUIRED_TOPICS:
+    for topic in schema.REQUIRED_TOPICS:
         if not by_topic.get(topic):
             if topic == Topic.TICK and not any(by_topic.get(t) for t in _TICK_TOPICS):
                 raise InvalidSession(f"{p}: zero-length session (no ticks recorded)")
@@ -187,7 +189,13 @@ def load_session(path: str | Path, *, frames: bool = False) -> SessionArrays:
         return out
 
     def poses(topic: Topic) -> np.ndarray:
-        return rows(topic, 16, lambda d: ss.matrix_from_pose(d["pose"]).ravel()).reshape(T, 4, 4)
+        out = np.full((T, 4, 4), np.nan)
+        at = [(index.get(m.log_time), m) for m in by_topic.get(topic, ())]
+        kept = [(k, m) for k, m in at if k is not None]
+        if kept:  # one batch conversion of every quaternion of the topic
+            rows_k = np.array([k for k, _ in kept], dtype=int)
+            out[rows_k] = codecs.matrices_from_poses([decode_message(m)["pose"] for _, m in kept])
+        return out
 
     T_base_probe, T_base_flange = poses(Topic.PROBE_POSE), poses(Topic.FLANGE_POSE)
     for name, arr in (("/probe/pose", T_base_probe), ("/probe/flange_pose", T_base_flange)):
@@ -196,25 +204,27 @@ def load_session(path: str | Path, *, frames: bool = False) -> SessionArrays:
             raise InvalidSession(f"{p}: NaN or missing {name} at tick {int(bad[0])} of {T}")
 
     def wrench(d: dict[str, Any]) -> np.ndarray:
-        return ss.floats([d["force"][k] for k in "xyz"] + [d["torque"][k] for k in "xyz"])
+        return codecs.floats([d["force"][k] for k in "xyz"] + [d["torque"][k] for k in "xyz"])
 
-    contact = rows(Topic.CONTACT, 2, lambda d: ss.floats([d["in_contact"], d["coupled_fraction"]]))
+    contact = rows(
+        Topic.CONTACT, 2, lambda d: codecs.floats([d["in_contact"], d["coupled_fraction"]])
+    )
     static = _static(by_topic)
     arrays = SessionArrays(
         path=p,
         info=info,
-        t_s=rows(Topic.TICK, 1, lambda d: ss.floats([d["t_s"]]))[:, 0],
+        t_s=rows(Topic.TICK, 1, lambda d: codecs.floats([d["t_s"]]))[:, 0],
         T_base_probe=T_base_probe,
         T_base_flange=T_base_flange,
         wrench_raw=rows(Topic.WRENCH_RAW, 6, wrench),
         wrench_filtered=rows(Topic.WRENCH_FILTERED, 6, wrench),
-        joint_positions=rows(Topic.JOINTS, 6, lambda d: ss.floats(d["position"])),
-        joint_velocities=rows(Topic.JOINTS, 6, lambda d: ss.floats(d["velocity"])),
+        joint_positions=rows(Topic.JOINTS, 6, lambda d: codecs.floats(d["position"])),
+        joint_velocities=rows(Topic.JOINTS, 6, lambda d: codecs.floats(d["velocity"])),
         in_contact=np.nan_to_num(contact[:, 0]) > 0.5,
         coupled_fraction=contact[:, 1],
-        image_state=rows(Topic.IMAGE_STATE, 6, lambda d: ss.floats(d["xi"])),
+        image_state=rows(Topic.IMAGE_STATE, 6, lambda d: codecs.floats(d["xi"])),
         pose_command=poses(Topic.POSE_COMMAND),
-        scan_phase=rows(Topic.SCAN_STATE, 1, lambda d: ss.floats([d["phase"]]))[:, 0],
+        scan_phase=rows(Topic.SCAN_STATE, 1, lambda d: codecs.floats([d["phase"]]))[:, 0],
         **static,
     )
     if frames:
@@ -226,17 +236,17 @@ def _static(by_topic: dict[str, list[Message]]) -> dict[str, Any]:
     landmarks = None
     if by_topic.get(Topic.LANDMARKS):
         d = decode_message(by_topic[Topic.LANDMARKS][-1])
-        landmarks = {k: ss.floats(d[k]) for k in ("navel", "left_nipple", "right_nipple")}
+        landmarks = {k: codecs.floats(d[k]) for k in ("navel", "left_nipple", "right_nipple")}
     frames: dict[str, np.ndarray] = {}
     for m in by_topic.get(Topic.TF_STATIC, ()):
         d = decode_message(m)
-        frames[d["child_frame_id"]] = ss.matrix_from_pose(
+        frames[d["child_frame_id"]] = codecs.matrix_from_pose(
             {"position": d["translation"], "orientation": d["rotation"]}
         )
     return {
         "landmarks_base": landmarks,
-        "T_base_W": frames.get(ss.Frame.W),
-        "T_base_camera": frames.get(ss.Frame.CAMERA),
+        "T_base_W": frames.get(schema.Frame.W),
+        "T_base_camera": frames.get(schema.Frame.CAMERA),
     }
 
 
@@ -248,12 +258,12 @@ def _with_frames(
         msgs = by_topic.get(topic, [])
         if not msgs:
             continue
-        first = ss.decode_image(decode_message(msgs[0]))
+        first = codecs.decode_image(decode_message(msgs[0]))
         stack = np.zeros((a.ticks, *first.shape), dtype=first.dtype)
         for m in msgs:
             k = index.get(m.log_time)
             if k is not None:
-                stack[k] = ss.decode_image(decode_message(m))
+                stack[k] = codecs.decode_image(decode_message(m))
         out[name] = stack > 127 if name == "liver_mask" else stack
     return replace(a, **out)
 
@@ -266,7 +276,10 @@ def check_session(path: str | Path) -> SessionInfo:
     """
     p = Path(path)
     if p.name.endswith(PART_SUFFIX):
-        raise InvalidSession(f"{p}: an unfinished recording; open the data folder to salvage it")
+        raise InvalidSession(
+            f"{p}: an unfinished recording; it is recovered when the studio or a recording "
+            "command next starts"
+        )
     return load_session(p).info
 
 

@@ -1,4 +1,4 @@
-"""The crash-safe 20 Hz session recorder (DESIGN.md §5, paper Sec. 3.1.3).
+"""The crash-safe 20 Hz session recorder (paper Sec. 3.1.3; ARCHITECTURE.md, the session format).
 
 The application tick calls :meth:`Recorder.on_tick` with the latest observation; slower streams
 (pose commands, scan state, a segmentation mask) are posted with :meth:`Recorder.update` from any
@@ -10,8 +10,9 @@ the caller waits (``drop_when_busy=False``, headless generation).
 Crash safety: the file is written as ``NAME.mcap.part``; about once a second the open chunk is
 closed and flushed (and fsynced with ``durable=True``), so a crash loses at most that second;
 :meth:`Recorder.finish` writes the summary and renames it to ``NAME.mcap`` with a sidecar JSON.
-A leftover ``.part`` is salvaged by `sessions.library` whenever the data folder is opened. The
-``.part`` file is flock-ed while recording so a salvage in another process leaves it alone.
+A leftover ``.part`` is salvaged by `SessionLibrary.salvage`, which the writers (the studio, the
+command-line verbs that record) call when they start. The ``.part`` file is flock-ed while
+recording so a salvage in another process leaves it alone.
 """
 
 from __future__ import annotations
@@ -33,21 +34,20 @@ from typing import IO, Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from server.dataroot import DataRoot
 from server.errors import RecorderError
-from server.sessions import schema as ss
-from server.sessions.schema import (
-    Frame,
+from server.sessions import codecs, record, schema
+from server.sessions.codecs import ScanState
+from server.sessions.record import (
     LandmarkSource,
     MaskSource,
     Outcome,
-    ScanState,
     SessionInfo,
     SessionKind,
     SessionSource,
-    Topic,
 )
+from server.sessions.schema import Frame, Topic
 
-SESSIONS_DIR = "sessions"
 PART_SUFFIX = ".mcap.part"
 _CHUNK_BYTES = 64 * 2**20  # large: chunks are closed by the once-a-second flush, not by size
 _SLOW_STREAMS = frozenset(
@@ -164,7 +164,7 @@ class Recorder:
         self._last_t_s = math.nan
         self._t0_s = math.nan
         self._t0_ns = time.time_ns()
-        self._quality = ss.QualityStats(info.rate_hz)
+        self._quality = record.QualityStats(info.rate_hz)
         self._static: dict[Frame, np.ndarray] = {}  # child -> T_base_child, /tf_static
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
@@ -202,7 +202,7 @@ class Recorder:
         landmarks_base: Mapping[str, np.ndarray] | None = None,
         landmark_source: LandmarkSource | str = LandmarkSource.PHANTOM_TRUTH,
         camera: CameraFrame | None = None,
-        rate_hz: float = ss.RATE_HZ,
+        rate_hz: float = schema.RATE_HZ,
         session_id: str | None = None,
         drop_when_busy: bool = True,
         durable: bool = True,
@@ -246,13 +246,13 @@ class Recorder:
             started_at=datetime.now(UTC).isoformat(timespec="seconds"),
             rate_hz=rate_hz,
         )
-        folder = Path(data_root) / SESSIONS_DIR
+        folder = DataRoot(data_root).sessions
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise RecorderError(
                 f"cannot create the sessions folder {folder}: {exc.strerror or exc}; choose a "
-                "writable --data folder"
+                "writable data folder"
             ) from None
         rec = cls(
             folder / f"{sid}{PART_SUFFIX}",
@@ -368,7 +368,7 @@ class Recorder:
         """Stop, write the summary and metadata, rename ``.part`` to ``.mcap``, write the sidecar.
 
         Raises:
-            RecorderError: writing failed; the ``.part`` stays and is salvaged on next open.
+            RecorderError: writing failed; the ``.part`` stays and is salvaged at the next start-up.
         """
         if self._closed:
             raise RecorderError(f"session {self._info.id} is already finished")
@@ -417,8 +417,8 @@ class Recorder:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else repr(exc)
         self._error = RecorderError(
             f"recording {self._part} stopped: {reason}. The disk may be full or the folder "
-            "unwritable; what was flushed so far is kept and recovered the next time the data "
-            "folder is opened"
+            "unwritable; what was flushed so far is kept and recovered the next time the studio "
+            "or a recording command starts"
         )
         with contextlib.suppress(Exception):
             if self._file is not None:
@@ -432,20 +432,20 @@ class Recorder:
             f = open(self._part, "xb")  # closed by finish, abort or _fail
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             w = Writer(f, chunk_size=_CHUNK_BYTES, compression=CompressionType.ZSTD)
-            w.start(profile=ss.PROFILE, library=ss.LIBRARY)
+            w.start(profile=schema.PROFILE, library=schema.LIBRARY)
             schema_ids = {
-                name: w.register_schema(name, ss.SCHEMA_ENCODING, ss.schema_bytes(name))
-                for name in sorted(set(ss.TOPIC_SCHEMAS.values()))
+                name: w.register_schema(name, schema.SCHEMA_ENCODING, schema.schema_bytes(name))
+                for name in sorted(set(schema.TOPIC_SCHEMAS.values()))
             }
-            for topic, name in ss.TOPIC_SCHEMAS.items():
+            for topic, name in schema.TOPIC_SCHEMAS.items():
                 self._channels[topic] = w.register_channel(
-                    str(topic), ss.MESSAGE_ENCODING, schema_ids[name]
+                    str(topic), schema.MESSAGE_ENCODING, schema_ids[name]
                 )
-            w.add_metadata(ss.METADATA_START, self._info.to_metadata())
+            w.add_metadata(schema.METADATA_START, self._info.to_metadata())
             f.flush()
         except OSError as exc:
             raise RecorderError(
-                f"cannot write {self._part}: {exc.strerror or exc}; choose a writable --data "
+                f"cannot write {self._part}: {exc.strerror or exc}; choose a writable data "
                 "folder with free space"
             ) from None
         self._file, self._writer = f, w
@@ -471,7 +471,7 @@ class Recorder:
                     self._chunk_start_ns = time_ns
                 if time_ns - self._static_ns >= 1_000_000_000 and self._static:
                     for child, T in self._static.items():
-                        data = ss.encode_frame_transform(time_ns, Frame.BASE, child, T)
+                        data = codecs.encode_frame_transform(time_ns, Frame.BASE, child, T)
                         self._msg(Topic.TF_STATIC, time_ns, data)
                     self._static_ns = time_ns
                 self._pending = True
@@ -524,41 +524,51 @@ class Recorder:
 
     def _write_tick(self, tick: int, dropped: int, s: dict[str, Any]) -> int:
         ns = self._time_ns(s["t_s"])
-        self._msg(Topic.TICK, ns, ss.encode_tick(ns, tick, s["t_s"], dropped))
-        self._msg(Topic.PROBE_POSE, ns, ss.encode_pose_in_frame(ns, Frame.BASE, s["T_base_probe"]))
+        self._msg(Topic.TICK, ns, codecs.encode_tick(ns, tick, s["t_s"], dropped))
         self._msg(
-            Topic.TF, ns, ss.encode_frame_transform(ns, Frame.BASE, Frame.PROBE, s["T_base_probe"])
+            Topic.PROBE_POSE, ns, codecs.encode_pose_in_frame(ns, Frame.BASE, s["T_base_probe"])
         )
         self._msg(
-            Topic.FLANGE_POSE, ns, ss.encode_pose_in_frame(ns, Frame.BASE, s["T_base_flange"])
+            Topic.TF,
+            ns,
+            codecs.encode_frame_transform(ns, Frame.BASE, Frame.PROBE, s["T_base_probe"]),
         )
-        self._msg(Topic.CONTACT, ns, ss.encode_contact(ns, s["in_contact"], s["coupled_fraction"]))
+        self._msg(
+            Topic.FLANGE_POSE, ns, codecs.encode_pose_in_frame(ns, Frame.BASE, s["T_base_flange"])
+        )
+        self._msg(
+            Topic.CONTACT, ns, codecs.encode_contact(ns, s["in_contact"], s["coupled_fraction"])
+        )
         if s["wrench_raw"] is not None:
-            self._msg(Topic.WRENCH_RAW, ns, ss.encode_wrench(ns, s["wrench_raw"]))
+            self._msg(Topic.WRENCH_RAW, ns, codecs.encode_wrench(ns, s["wrench_raw"]))
         if s["wrench_filtered"] is not None:
-            self._msg(Topic.WRENCH_FILTERED, ns, ss.encode_wrench(ns, s["wrench_filtered"]))
+            self._msg(Topic.WRENCH_FILTERED, ns, codecs.encode_wrench(ns, s["wrench_filtered"]))
         if s["joint_positions"] is not None:
             vel = s["joint_velocities"]
             vel = np.full(6, np.nan) if vel is None else vel
-            self._msg(Topic.JOINTS, ns, ss.encode_joint_state(ns, s["joint_positions"], vel))
+            self._msg(Topic.JOINTS, ns, codecs.encode_joint_state(ns, s["joint_positions"], vel))
         if s["ultrasound"] is not None:
-            jpeg = ss.jpeg_from_image(np.asarray(s["ultrasound"], dtype=np.uint8))
-            data = ss.encode_compressed_image(ns, Frame.ULTRASOUND, jpeg, "jpeg")
+            jpeg = codecs.jpeg_from_image(np.asarray(s["ultrasound"], dtype=np.uint8))
+            data = codecs.encode_compressed_image(ns, Frame.ULTRASOUND, jpeg, "jpeg")
             self._msg(Topic.ULTRASOUND, ns, data)
         xi = s["image_state"]
         if s["liver_mask"] is not None:
             mask = np.asarray(s["liver_mask"], dtype=bool)
-            png = ss.png_from_mask(mask)
-            self._msg(Topic.MASK, ns, ss.encode_compressed_image(ns, Frame.ULTRASOUND, png, "png"))
+            png = codecs.png_from_mask(mask)
+            self._msg(
+                Topic.MASK, ns, codecs.encode_compressed_image(ns, Frame.ULTRASOUND, png, "png")
+            )
             if xi is None:
                 xi = _image_state(mask)
         if xi is not None:
-            self._msg(Topic.IMAGE_STATE, ns, ss.encode_image_state(ns, xi, self._info.mask_source))
+            self._msg(
+                Topic.IMAGE_STATE, ns, codecs.encode_image_state(ns, xi, self._info.mask_source)
+            )
         if s["pose_command"] is not None:
             self._msg(
                 Topic.POSE_COMMAND,
                 ns,
-                ss.encode_pose_command(
+                codecs.encode_pose_command(
                     ns,
                     s["pose_command"],
                     admittance=s["admittance_force_n"] is not None,
@@ -568,12 +578,12 @@ class Recorder:
                 ),
             )
         if s["scan_state"] is not None:
-            self._msg(Topic.SCAN_STATE, ns, ss.encode_scan_state(ns, s["scan_state"]))
+            self._msg(Topic.SCAN_STATE, ns, codecs.encode_scan_state(ns, s["scan_state"]))
         return ns
 
     def _write_landmarks(self, lm: dict[str, np.ndarray], source: str) -> None:
         ns = self._time_ns(self._last_t_s)
-        self._msg(Topic.LANDMARKS, ns, ss.encode_landmarks(ns, lm, source))
+        self._msg(Topic.LANDMARKS, ns, codecs.encode_landmarks(ns, lm, source))
         try:
             from learner.frames import phantom_frame
 
@@ -588,29 +598,34 @@ class Recorder:
         self._msg(
             Topic.CAMERA_RGB,
             ns,
-            ss.encode_compressed_image(
-                ns, Frame.CAMERA, ss.jpeg_from_image(np.asarray(cam.rgb, dtype=np.uint8)), "jpeg"
+            codecs.encode_compressed_image(
+                ns,
+                Frame.CAMERA,
+                codecs.jpeg_from_image(np.asarray(cam.rgb, dtype=np.uint8)),
+                "jpeg",
             ),
         )
         self._msg(
             Topic.CAMERA_DEPTH,
             ns,
-            ss.encode_compressed_image(ns, Frame.CAMERA, ss.png_from_depth(cam.depth_m), "png"),
+            codecs.encode_compressed_image(
+                ns, Frame.CAMERA, codecs.png_from_depth(cam.depth_m), "png"
+            ),
         )
-        self._msg(Topic.CAMERA_CALIBRATION, ns, ss.encode_camera_calibration(ns, cam.K, w, h))
+        self._msg(Topic.CAMERA_CALIBRATION, ns, codecs.encode_camera_calibration(ns, cam.K, w, h))
         if cam.T_base_camera is not None:
             self._static[Frame.CAMERA] = np.asarray(cam.T_base_camera, dtype=float)
 
     def _write_finish(self, info: SessionInfo) -> None:
         assert self._writer is not None and self._file is not None
-        self._writer.add_metadata(ss.METADATA_SESSION, info.to_metadata())
+        self._writer.add_metadata(schema.METADATA_SESSION, info.to_metadata())
         self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
         os.replace(self._part, self._final)
         self._file.close()  # releases the lock only after the rename
         self._file = None
-        ss.write_sidecar(self._final, info)
+        record.write_sidecar(self._final, info)
 
 
 def _copy(value: Any) -> Any:

@@ -112,9 +112,8 @@ class Studio:
         try:
             from server.sessions.library import SessionLibrary
 
-            salvaged = SessionLibrary(self.data_root).salvaged
-            if salvaged:
-                print(f"recovered {len(salvaged)} interrupted recording(s)", flush=True)
+            for line in SessionLibrary(self.data_root).salvage().lines():
+                print(line, flush=True)
         except Exception as exc:  # the studio runs without the library; the Library tab says why
             print(f"session salvage failed: {exc}", flush=True)
         self.loop.start()
@@ -321,7 +320,7 @@ class Studio:
         """The session library of the data folder (`server.sessions.library.SessionLibrary`)."""
         from server.sessions.library import SessionLibrary
 
-        return SessionLibrary(self.data_root, salvage=False)
+        return SessionLibrary(self.data_root)
 
     def list_sessions(self, *, trash: bool = False) -> list[dict[str, Any]]:
         """Every session's metadata (newest first) and the files that could not be read."""

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from learner.manifold import IDENTITY_QUAT as IDENTITY
 from learner.manifold import (
     QuaternionError,
     angular_distance,
@@ -122,3 +123,70 @@ def test_bad_inputs_raise() -> None:
         quat_from_matrix(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(QuaternionError, match=r"\(\.\.\., 3\)"):
         quat_exp(np.zeros(4))
+
+
+# ---- against scipy's Rotation (a second implementation) --------------------------------------
+
+
+def test_log_exp_against_scipy_rotvec() -> None:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    r, r_ref = Rotation.random(300, rng=rng), Rotation.random(300, rng=rng)
+    q = r.as_quat(scalar_first=True)  # not canonical: half of them have w < 0
+    q_ref = r_ref.as_quat(scalar_first=True)
+    # Eq. (2) is half the rotation vector, whichever of ±q is given
+    np.testing.assert_allclose(quat_log(q), r.as_rotvec() / 2, atol=1e-12)
+    np.testing.assert_allclose(quat_log(-q), r.as_rotvec() / 2, atol=1e-12)
+    rel = r * r_ref.inv()  # q * q̄_ref
+    np.testing.assert_allclose(log_map(q, q_ref), rel.as_rotvec() / 2, atol=1e-12)
+    # Eqs. (14)-(15): Exp(v) is the rotation by 2v, composed on the left of q_ref
+    v = random_tangent(rng, 300, np.pi / 2)
+    expected = Rotation.from_rotvec(2 * v) * r_ref
+    np.testing.assert_allclose(
+        matrix_from_quat(exp_map(v, q_ref)), expected.as_matrix(), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        quat_exp(v),
+        Rotation.from_rotvec(2 * v).as_quat(canonical=True, scalar_first=True),
+        atol=1e-12,
+    )
+    # Eq. (23): the rotation angle between q and q_ref
+    np.testing.assert_allclose(angular_distance(q, q_ref), rel.magnitude(), atol=1e-12)
+
+
+def test_log_exp_and_distance_near_zero_and_pi() -> None:
+    from scipy.spatial.transform import Rotation
+
+    axis = np.array([0.6, 0.0, 0.8])
+    for angle in (1e-8, 1e-12):
+        q = Rotation.from_rotvec(angle * axis).as_quat(scalar_first=True)
+        np.testing.assert_allclose(quat_log(q), angle * axis / 2, rtol=1e-9, atol=0)
+        assert angular_distance(q, IDENTITY) == pytest.approx(angle, rel=1e-9)
+        R = matrix_from_quat(q)
+        assert 2 * np.linalg.norm(quat_log(quat_from_matrix(R))) == pytest.approx(angle, rel=1e-6)
+    for delta in (0.0, 1e-9, 1e-6):
+        angle = np.pi - delta
+        q = Rotation.from_rotvec(angle * axis).as_quat(scalar_first=True)
+        v = quat_log(q)
+        assert 2 * np.linalg.norm(v) == pytest.approx(angle, abs=1e-12)
+        assert angular_distance(q, IDENTITY) == pytest.approx(angle, abs=1e-12)
+        # the tangent vector may flip sign at π (q and -q), the rotation does not
+        np.testing.assert_allclose(
+            matrix_from_quat(quat_exp(v)),
+            Rotation.from_rotvec(angle * axis).as_matrix(),
+            atol=1e-12,
+        )
+
+
+def test_riemannian_mean_of_a_symmetric_cluster_is_its_centre_as_scipy_says() -> None:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(6)
+    centre = Rotation.random(rng=rng)
+    v = random_tangent(rng, 100, 0.4)
+    spread = Rotation.from_rotvec(2 * np.vstack([v, -v])) * centre  # symmetric about centre
+    qs = spread.as_quat(scalar_first=True) * rng.choice([-1.0, 1.0], size=(200, 1))
+    mean = riemannian_mean(qs)
+    assert angular_distance(mean, centre.as_quat(scalar_first=True)) < 1e-9
+    assert angular_distance(mean, spread.mean().as_quat(scalar_first=True)) < 1e-9

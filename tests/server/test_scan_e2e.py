@@ -13,8 +13,8 @@ from learner.scan import ScanConfig
 from server.cli import main
 from server.pipelines.evaluate_scan import evaluate, repeatability
 from server.pipelines.scan_runner import CLEAR_VIEW_M, load_or_calibrate, run_scan
+from server.sessions import MaskSource
 from server.sessions.library import load_session
-from server.sessions.schema import MaskSource
 from sim.rig import SimRig
 
 REPORT_KEYS = {

@@ -13,8 +13,10 @@ from _sessions_fakes import ellipse_mask, record, samples
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from learner.image_state import image_state
-from server.sessions import schema as ss
+from server.errors import InvalidSession
+from server.sessions import codecs, schema
 from server.sessions.library import load_session, read_info
+from server.sessions.record import SessionInfo, SessionKind, SessionSource
 
 # Required fields of Foxglove's well-known schemas (foxglove-sdk schemas/jsonschema/*.json).
 FOXGLOVE_REQUIRED = {
@@ -111,7 +113,7 @@ def test_round_trip_gives_the_same_arrays_and_metadata(session: tuple[Path, list
     assert info.duration_s == pytest.approx(1.5)
     assert info.effective_hz == pytest.approx(20.0)
     assert info.force_n_mean == pytest.approx(np.linalg.norm([0.1, -0.1, 14.0]), abs=1e-4)
-    assert info.schema_version == ss.SCHEMA_VERSION
+    assert info.schema_version == schema.SCHEMA_VERSION
     # the sidecar and the MCAP metadata record say the same
     assert read_info(path, use_sidecar=False) == read_info(path)
 
@@ -126,7 +128,7 @@ def test_the_mcap_library_validates_the_file(session: tuple[Path, list[Any]]) ->
         assert n == summary.statistics.message_count > 0
         assert len(summary.chunk_indexes) == summary.statistics.chunk_count >= 1
         names = [m.name for m in reader.iter_metadata()]
-        assert ss.METADATA_START in names and ss.METADATA_SESSION in names
+        assert schema.METADATA_START in names and schema.METADATA_SESSION in names
         assert reader.get_header().library.startswith("liverscan-studio/")
     with open(path, "rb") as f:  # a linear read over the whole file, footer and magic included
         assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
@@ -142,9 +144,9 @@ def test_schemas_are_foxglove_ones_and_every_message_conforms(
         summary = reader.get_summary()
         assert summary is not None
         for ch in summary.channels.values():
-            schema = summary.schemas[ch.schema_id]
-            assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
-            assert ss.TOPIC_SCHEMAS[ss.Topic(ch.topic)] == schema.name
+            rec = summary.schemas[ch.schema_id]
+            assert ch.message_encoding == "json" and rec.encoding == "jsonschema"
+            assert schema.TOPIC_SCHEMAS[schema.Topic(ch.topic)] == rec.name
         for schema_rec, channel, message in reader.iter_messages():
             assert schema_rec is not None
             doc = json.loads(schema_rec.data)
@@ -169,10 +171,15 @@ def test_topic_list_of_a_demo(session: tuple[Path, list[Any]]) -> None:
     assert summary is not None and summary.statistics is not None
     counts = summary.statistics.channel_message_counts
     by_topic = {c.topic: counts.get(cid, 0) for cid, c in summary.channels.items()}
-    for topic in (ss.Topic.TICK, ss.Topic.PROBE_POSE, ss.Topic.ULTRASOUND, ss.Topic.MASK):
+    for topic in (
+        schema.Topic.TICK,
+        schema.Topic.PROBE_POSE,
+        schema.Topic.ULTRASOUND,
+        schema.Topic.MASK,
+    ):
         assert by_topic[topic] == 30
-    assert by_topic[ss.Topic.LANDMARKS] == 1
-    assert by_topic[ss.Topic.TF_STATIC] >= 2  # base->W at start and again a second later
+    assert by_topic[schema.Topic.LANDMARKS] == 1
+    assert by_topic[schema.Topic.TF_STATIC] >= 2  # base->W at start and again a second later
 
 
 def test_quaternion_conversion_matches_the_matrix_at_every_branch() -> None:
@@ -182,27 +189,34 @@ def test_quaternion_conversion_matches_the_matrix_at_every_branch() -> None:
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
         Rs.append(q * np.sign(np.linalg.det(q)))
     for R in Rs:
-        back = ss.matrix_from_quat_xyzw(ss.quat_xyzw_from_matrix(R))
-        np.testing.assert_allclose(back, R, atol=1e-12)
+        T = np.eye(4)
+        T[:3, :3] = R
+        msg = json.loads(codecs.encode_pose_in_frame(0, "base", T))
+        assert msg["pose"]["orientation"]["w"] >= 0  # canonical: one of q, -q
+        np.testing.assert_allclose(codecs.matrix_from_pose(msg["pose"]), T, atol=1e-12)
+    # a pose with NaN is written as nulls and reads back as NaN
+    T = np.eye(4)
+    T[0, 0] = np.nan
+    msg = json.loads(codecs.encode_pose_in_frame(0, "base", T))
+    assert set(msg["pose"]["orientation"].values()) == {None}
+    assert np.isnan(codecs.matrix_from_pose(msg["pose"])[:3, :3]).all()
 
 
 def test_metadata_round_trip_and_bad_metadata() -> None:
-    info = ss.SessionInfo(
+    info = SessionInfo(
         id="x",
-        kind=ss.SessionKind.SCAN,
-        source=ss.SessionSource.AUTONOMOUS,
+        kind=SessionKind.SCAN,
+        source=SessionSource.AUTONOMOUS,
         phantom={"x_m": 0.1},
         model_ids=("a", "b"),
         seed=7,
     )
-    assert ss.SessionInfo.from_metadata(info.to_metadata()) == info
-    assert ss.SessionInfo.from_json(info.to_json()) == info
-    with pytest.raises(ss.InvalidSession, match="incomplete or malformed"):
-        ss.SessionInfo.from_json({"id": "x", "kind": "lecture", "source": "browser"})
-    with pytest.raises(ss.InvalidSession, match="not JSON"):
-        ss.SessionInfo.from_metadata(
-            {"id": "x", "kind": "demo", "source": "browser", "ticks": "many"}
-        )
+    assert SessionInfo.from_metadata(info.to_metadata()) == info
+    assert SessionInfo.from_json(info.to_json()) == info
+    with pytest.raises(InvalidSession, match="incomplete or malformed"):
+        SessionInfo.from_json({"id": "x", "kind": "lecture", "source": "browser"})
+    with pytest.raises(InvalidSession, match="not JSON"):
+        SessionInfo.from_metadata({"id": "x", "kind": "demo", "source": "browser", "ticks": "many"})
 
 
 def test_a_nan_pose_is_written_as_null_and_read_back_as_an_error(tmp_path: Path) -> None:
@@ -212,14 +226,14 @@ def test_a_nan_pose_is_written_as_null_and_read_back_as_an_error(tmp_path: Path)
     T[0, 3] = np.nan
     ticks[5] = type(bad)(**{**bad.__dict__, "T_base_probe": T})
     done = record(tmp_path, ticks)
-    with pytest.raises(ss.InvalidSession, match=r"NaN or missing /probe/pose at tick 5"):
+    with pytest.raises(InvalidSession, match=r"NaN or missing /probe/pose at tick 5"):
         load_session(done.path)
 
 
 def test_masks_decode_exactly() -> None:
     m = ellipse_mask(3, 10)
-    msg = json.loads(ss.encode_compressed_image(0, "us", ss.png_from_mask(m), "png"))
-    np.testing.assert_array_equal(ss.decode_image(msg) > 127, m)
+    msg = json.loads(codecs.encode_compressed_image(0, "us", codecs.png_from_mask(m), "png"))
+    np.testing.assert_array_equal(codecs.decode_image(msg) > 127, m)
 
 
 def test_inline_writing_gives_the_same_file_content_as_the_writer_thread(tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ from mcap.writer import Writer
 from server.cli import main
 from server.errors import InvalidArgument, InvalidSession, ServerError, SessionNotFound
 from server.sessions import library as sessions_module
-from server.sessions import schema as ss
+from server.sessions import schema
 from server.sessions.library import (
     SessionLibrary,
     check_session,
@@ -25,6 +25,7 @@ from server.sessions.library import (
     load_session,
     read_info,
 )
+from server.sessions.record import sidecar_path, write_sidecar
 from server.sessions.recorder import Recorder
 
 
@@ -74,7 +75,7 @@ def corpus(tmp_path: Path) -> dict[str, Path]:
         cid = w.register_channel("/chatter", "json", w.register_schema("Chat", "jsonschema", b"{}"))
         w.add_message(cid, 1, b'{"text": "hi"}', 1)
         w.finish()
-    _without_topic(good[1], bad["missing"], str(ss.Topic.PROBE_POSE))
+    _without_topic(good[1], bad["missing"], str(schema.Topic.PROBE_POSE))
     bad["zero"] = Recorder.start(tmp_path, kind="demo", source="browser").finish().path
     nan_ticks = samples(10, frames=False)
     T = nan_ticks[4].T_base_flange.copy()
@@ -135,8 +136,8 @@ def test_listing_200_sessions_reads_no_frames(
         dst = first.with_name(f"{sid}.mcap")
         shutil.copy(first, dst)
         info = read_info(first).with_(id=sid)
-        ss.write_sidecar(dst, info)
-    ss.sidecar_path(first).unlink()  # one without a sidecar: read from the MCAP summary
+        write_sidecar(dst, info)
+    sidecar_path(first).unlink()  # one without a sidecar: read from the MCAP summary
 
     def no_frames(*_: object, **__: object) -> None:
         raise AssertionError("listing must not read messages")
@@ -146,7 +147,7 @@ def test_listing_200_sessions_reads_no_frames(
     listing = SessionLibrary(tmp_path).list()
     elapsed = time.perf_counter() - t0
     assert len(listing.sessions) == 200 and not listing.problems
-    assert ss.sidecar_path(first).exists()  # rewritten from the summary
+    assert sidecar_path(first).exists()  # rewritten from the summary
     print(f"listed 200 sessions in {elapsed * 1e3:.0f} ms")
 
 
@@ -154,7 +155,7 @@ def test_delete_restore_round_trip(tmp_path: Path) -> None:
     done = record(tmp_path, samples(8, frames=False))
     lib = SessionLibrary(tmp_path)
     trashed = lib.delete(done.info.id)
-    assert trashed.parent.name == "trash" and ss.sidecar_path(trashed).exists()
+    assert trashed.parent.name == "trash" and sidecar_path(trashed).exists()
     assert lib.list().sessions == ()
     assert [e.id for e in lib.list(trash=True).sessions] == [done.info.id]
     assert lib.restore(done.info.id) == done.path

@@ -52,10 +52,11 @@ def test_sigkill_loses_at_most_about_a_second_and_is_listed_after(tmp_path: Path
     assert handed >= 70
     assert len(list((tmp_path / "sessions").glob(f"*{PART_SUFFIX}"))) == 1
 
-    lib = SessionLibrary(tmp_path)  # opening the data folder salvages the leftover
-    assert len(lib.salvaged) == 1
+    lib = SessionLibrary(tmp_path)
+    salvaged = lib.salvage().recovered  # what a writer does once as it starts
+    assert len(salvaged) == 1
     listing = lib.list()
-    assert [e.id for e in listing.sessions] == [lib.salvaged[0].id]
+    assert [e.id for e in listing.sessions] == [salvaged[0].id]
     info = listing.sessions[0].info
     assert info.recovered and info.source == "browser" and info.operator == "crash test"
     lost = handed - info.ticks
@@ -103,9 +104,9 @@ def test_disk_full_is_a_clear_error_and_the_caller_keeps_running(tmp_path: Path)
     assert "still running" in out.stdout
     assert "disk may be full" in out.stdout and "recovered the next time" in out.stdout
     # what was flushed before the disk filled up is salvaged
-    lib = SessionLibrary(tmp_path)
-    assert len(lib.salvaged) == 1 and lib.salvaged[0].info.recovered
-    assert lib.salvaged[0].info.ticks > 0
+    salvaged = SessionLibrary(tmp_path).salvage().recovered
+    assert len(salvaged) == 1 and salvaged[0].info.recovered
+    assert salvaged[0].info.ticks > 0
 
 
 def test_an_unwritable_data_folder_is_a_clear_error(tmp_path: Path) -> None:
@@ -121,8 +122,7 @@ def test_a_live_recording_is_not_salvaged_by_another_opener(tmp_path: Path) -> N
     rec = Recorder.start(tmp_path, kind="demo", source="browser", drop_when_busy=False)
     for s in samples(5, frames=False):
         rec.on_tick(s)
-    lib = SessionLibrary(tmp_path)
-    assert lib.salvaged == () and rec.path.exists()
+    assert SessionLibrary(tmp_path).salvage().recovered == () and rec.path.exists()
     done = rec.finish()
     assert done.path.exists() and not rec.path.exists()
     assert [e.id for e in SessionLibrary(tmp_path).list().sessions] == [done.info.id]
@@ -151,7 +151,7 @@ def test_an_unrecoverable_part_goes_to_the_trash_and_is_reported(tmp_path: Path)
     sessions.mkdir()
     (sessions / f"junk{PART_SUFFIX}").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 5)
     lib = SessionLibrary(tmp_path)
-    assert lib.salvaged == ()
+    assert lib.salvage().recovered == ()
     [problem] = lib.list().problems
     assert "nothing recoverable" in problem.reason and "trash" in problem.reason
     assert (tmp_path / "trash" / f"junk{PART_SUFFIX}").exists()
@@ -169,3 +169,44 @@ def test_a_malformed_frame_does_not_stop_the_recording(tmp_path: Path) -> None:
     with pytest.raises(RecorderError, match="unknown fields"):
         other.on_tick(ticks[0], colour=1)
     other.abort()
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+def test_reading_the_library_leaves_every_file_where_it_was(tmp_path: Path) -> None:
+    done = record(tmp_path, samples(6, frames=False))
+    sessions = tmp_path / "sessions"
+    # a recording cut short: the first half of a finished file, renamed as the recorder names it
+    data = done.path.read_bytes()
+    part = sessions / f"cut{PART_SUFFIX}"
+    part.write_bytes(data[: len(data) // 2])
+    (sessions / f"junk{PART_SUFFIX}").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 5)
+    (sessions / "cut-short-rewrite.mcap.tmp").write_bytes(b"half a rewrite")
+    before = _tree(tmp_path)
+
+    lib = SessionLibrary(tmp_path)
+    listing = lib.list()
+    assert [e.id for e in listing.sessions] == [done.info.id]
+    assert listing.unfinished == (sessions / f"cut{PART_SUFFIX}", sessions / f"junk{PART_SUFFIX}")
+    lib.list(trash=True)
+    load_session(done.path)
+    SessionLibrary(tmp_path).list()
+    assert _tree(tmp_path) == before  # nothing moved, created, deleted or rewritten
+    assert not (tmp_path / "trash").exists()
+
+    result = lib.salvage()
+    [recovered] = result.recovered
+    assert recovered.path == sessions / "cut.mcap" and recovered.info.recovered
+    assert recovered.info.ticks > 0 and load_session(recovered.path).ticks == recovered.info.ticks
+    [problem] = result.problems
+    assert "nothing recoverable" in problem.reason
+    assert any("recovered interrupted recording" in line for line in result.lines())
+    assert (tmp_path / "trash" / f"junk{PART_SUFFIX}").exists()
+    assert not list(sessions.glob("*.part")) and not list(sessions.glob("*.tmp"))
+    after = lib.list()
+    assert sorted(e.path.name for e in after.sessions) == sorted([done.path.name, "cut.mcap"])
+    assert after.unfinished == () and lib.salvage().recovered == ()

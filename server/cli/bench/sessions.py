@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from server.cli.bench import timing_summary
-from server.sessions import schema as ss
+from server.sessions import record, schema
 from server.sessions.library import SessionLibrary, read_info, salvage_part
 from server.sessions.recorder import PART_SUFFIX, Recorder, TickSample
 
@@ -94,7 +94,7 @@ def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     for k in range(args.repeats):
         path, dt = _record(root / f"rec{k}", ticks)
         record_s.append(dt)
-    recorded_s = args.ticks / ss.RATE_HZ
+    recorded_s = args.ticks / schema.RATE_HZ
     out: dict[str, Any] = {
         "ticks_per_session": args.ticks,
         "session_mb": round(path.stat().st_size / 2**20, 2),
@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     for k in range(args.sessions - 1):
         dst = first.with_name(f"copy-{k:04d}.mcap")
         shutil.copy(first, dst)
-        ss.write_sidecar(dst, info.with_(id=dst.stem))
+        record.write_sidecar(dst, info.with_(id=dst.stem))
     list_s, summary_s = [], []
     for _ in range(args.repeats):
         t0 = time.perf_counter()

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 import viser
-import viser.transforms as vtf
 
+from learner.rotations import quat_from_matrix
 from server.studio.ui.us_view import FanGeometry, fan_geometry, fan_rgba
 
 SKIN_RGB = (232, 190, 160)
@@ -50,8 +50,11 @@ def load_ur3_model() -> Any:
 
 
 def wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion wxyz of a (3, 3) rotation."""
-    return np.asarray(vtf.SO3.from_matrix(np.asarray(R, dtype=float)).wxyz)
+    """(4,) unit quaternion wxyz of a (3, 3) rotation; NaN for a matrix with NaN (nothing drawn)."""
+    m = np.asarray(R, dtype=float)
+    if not np.all(np.isfinite(m)):
+        return np.full(4, np.nan)
+    return quat_from_matrix(m, check=False)
 
 
 # The fan image lies in the probe's x-z plane. viser draws an image's first row at local -y and
