@@ -20,16 +20,10 @@ from server.sessions.record import (
     SessionKind,
     SessionSource,
 )
-from server.sessions.recorder import (
-    PART_SUFFIX,
-    CameraFrame,
-    Finished,
-    Recorder,
-    TickSample,
-    new_session_id,
-)
+from server.sessions.recorder import Finished, Recorder, new_session_id
 from server.sessions.salvage import salvage_part
-from server.sessions.schema import RATE_HZ, SCHEMA_VERSION, Frame, Topic
+from server.sessions.schema import PART_SUFFIX, RATE_HZ, SCHEMA_VERSION, Frame, Topic
+from server.sessions.tick import CameraFrame, TickSample
 
 __all__ = [
     "PART_SUFFIX", "RATE_HZ", "SCHEMA_VERSION", "CameraFrame", "Finished", "Frame",

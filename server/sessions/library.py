@@ -31,9 +31,8 @@ from server.sessions.reader import (
     read_info,
 )
 from server.sessions.record import Outcome, SessionEntry
-from server.sessions.recorder import PART_SUFFIX
 from server.sessions.salvage import quality_from_messages, read_all, salvage_part, write_indexed
-from server.sessions.schema import Topic
+from server.sessions.schema import PART_SUFFIX, Topic
 
 __all__ = [
     "Listing", "Problem", "Salvage", "SessionArrays", "SessionEntry", "SessionLibrary",

@@ -21,8 +21,7 @@ from mcap.records import Message
 from server.errors import InvalidSession
 from server.sessions import codecs, record, schema
 from server.sessions.record import SessionInfo
-from server.sessions.recorder import PART_SUFFIX
-from server.sessions.schema import Topic
+from server.sessions.schema import PART_SUFFIX, Topic
 
 _TICK_TOPICS = frozenset(set(Topic) - set(schema.STATIC_TOPICS))
 

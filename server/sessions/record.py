@@ -197,7 +197,7 @@ class SessionEntry:
         return self.info.id
 
     def to_json(self) -> dict[str, Any]:
-        """The `demos list --json` object: the issue's keys first, then useful extras."""
+        """The JSON object of one listed session: identity and quality first, then the rest."""
         i = self.info
         return {
             "id": i.id,

@@ -1,4 +1,4 @@
-"""The crash-safe 20 Hz session recorder (paper Sec. 3.1.3; ARCHITECTURE.md, the session format).
+"""The crash-safe 20 Hz session recorder (paper Sec. 3.1.3; the format is in ARCHITECTURE.md).
 
 The application tick calls :meth:`Recorder.on_tick` with the latest observation; slower streams
 (pose commands, scan state, a segmentation mask) are posted with :meth:`Recorder.update` from any
@@ -37,7 +37,6 @@ from mcap.writer import CompressionType, Writer
 from server.dataroot import DataRoot
 from server.errors import RecorderError
 from server.sessions import codecs, record, schema
-from server.sessions.codecs import ScanState
 from server.sessions.record import (
     LandmarkSource,
     MaskSource,
@@ -46,9 +45,9 @@ from server.sessions.record import (
     SessionKind,
     SessionSource,
 )
-from server.sessions.schema import Frame, Topic
+from server.sessions.schema import PART_SUFFIX, Frame, Topic
+from server.sessions.tick import CameraFrame, TickSample, camera_messages, frame_w, tick_messages
 
-PART_SUFFIX = ".mcap.part"
 _CHUNK_BYTES = 64 * 2**20  # large: chunks are closed by the once-a-second flush, not by size
 _SLOW_STREAMS = frozenset(
     {
@@ -61,64 +60,6 @@ _SLOW_STREAMS = frozenset(
         "ultrasound",
     }
 )
-
-
-@dataclass(frozen=True)
-class TickSample:
-    """Everything recorded at one application tick; None means "not available".
-
-    Arrays: poses (4, 4), wrenches (6,) [f, tau] in the probe frame, joints (6,), ultrasound
-    (H, W) uint8, liver_mask (H, W) bool, image_state (6,).
-    """
-
-    t_s: float
-    T_base_probe: np.ndarray
-    T_base_flange: np.ndarray
-    wrench_raw: np.ndarray | None = None
-    wrench_filtered: np.ndarray | None = None
-    joint_positions: np.ndarray | None = None
-    joint_velocities: np.ndarray | None = None
-    ultrasound: np.ndarray | None = None
-    in_contact: bool = False
-    coupled_fraction: float | None = None
-    liver_mask: np.ndarray | None = None
-    image_state: np.ndarray | None = None
-    pose_command: np.ndarray | None = None
-    admittance_force_n: float | None = None  # admittance target when on, None when off
-    scan_state: ScanState | None = None
-
-    @classmethod
-    def from_observation(cls, obs: Any, **extra: Any) -> TickSample:
-        """From a rig observation (`learner.rig.RigObservation`; the simulator's
-        `liver_mask_truth` and `coupled_fraction` are used when present) plus `extra` fields."""
-        kw: dict[str, Any] = {
-            "t_s": float(obs.t_s),
-            "T_base_probe": obs.T_base_probe,
-            "T_base_flange": obs.T_base_flange,
-            "in_contact": bool(getattr(obs, "in_contact", False)),
-        }
-        for name in (
-            "wrench_raw",
-            "wrench_filtered",
-            "joint_positions",
-            "joint_velocities",
-            "ultrasound",
-            "coupled_fraction",
-        ):
-            kw[name] = getattr(obs, name, None)
-        kw["liver_mask"] = getattr(obs, "liver_mask_truth", None)
-        kw.update(extra)
-        return cls(**kw)
-
-
-@dataclass(frozen=True)
-class CameraFrame:
-    """One RGB-D frame and the *estimated* camera pose, recorded once at session start."""
-
-    rgb: np.ndarray  # (H, W, 3) uint8
-    depth_m: np.ndarray  # (H, W) float32, NaN where invalid
-    K: np.ndarray  # (3, 3)
-    T_base_camera: np.ndarray | None = None  # (4, 4) from hand-eye calibration
 
 
 @dataclass(frozen=True)
@@ -524,95 +465,22 @@ class Recorder:
 
     def _write_tick(self, tick: int, dropped: int, s: dict[str, Any]) -> int:
         ns = self._time_ns(s["t_s"])
-        self._msg(Topic.TICK, ns, codecs.encode_tick(ns, tick, s["t_s"], dropped))
-        self._msg(
-            Topic.PROBE_POSE, ns, codecs.encode_pose_in_frame(ns, Frame.BASE, s["T_base_probe"])
-        )
-        self._msg(
-            Topic.TF,
-            ns,
-            codecs.encode_frame_transform(ns, Frame.BASE, Frame.PROBE, s["T_base_probe"]),
-        )
-        self._msg(
-            Topic.FLANGE_POSE, ns, codecs.encode_pose_in_frame(ns, Frame.BASE, s["T_base_flange"])
-        )
-        self._msg(
-            Topic.CONTACT, ns, codecs.encode_contact(ns, s["in_contact"], s["coupled_fraction"])
-        )
-        if s["wrench_raw"] is not None:
-            self._msg(Topic.WRENCH_RAW, ns, codecs.encode_wrench(ns, s["wrench_raw"]))
-        if s["wrench_filtered"] is not None:
-            self._msg(Topic.WRENCH_FILTERED, ns, codecs.encode_wrench(ns, s["wrench_filtered"]))
-        if s["joint_positions"] is not None:
-            vel = s["joint_velocities"]
-            vel = np.full(6, np.nan) if vel is None else vel
-            self._msg(Topic.JOINTS, ns, codecs.encode_joint_state(ns, s["joint_positions"], vel))
-        if s["ultrasound"] is not None:
-            jpeg = codecs.jpeg_from_image(np.asarray(s["ultrasound"], dtype=np.uint8))
-            data = codecs.encode_compressed_image(ns, Frame.ULTRASOUND, jpeg, "jpeg")
-            self._msg(Topic.ULTRASOUND, ns, data)
-        xi = s["image_state"]
-        if s["liver_mask"] is not None:
-            mask = np.asarray(s["liver_mask"], dtype=bool)
-            png = codecs.png_from_mask(mask)
-            self._msg(
-                Topic.MASK, ns, codecs.encode_compressed_image(ns, Frame.ULTRASOUND, png, "png")
-            )
-            if xi is None:
-                xi = _image_state(mask)
-        if xi is not None:
-            self._msg(
-                Topic.IMAGE_STATE, ns, codecs.encode_image_state(ns, xi, self._info.mask_source)
-            )
-        if s["pose_command"] is not None:
-            self._msg(
-                Topic.POSE_COMMAND,
-                ns,
-                codecs.encode_pose_command(
-                    ns,
-                    s["pose_command"],
-                    admittance=s["admittance_force_n"] is not None,
-                    force_n=math.nan
-                    if s["admittance_force_n"] is None
-                    else s["admittance_force_n"],
-                ),
-            )
-        if s["scan_state"] is not None:
-            self._msg(Topic.SCAN_STATE, ns, codecs.encode_scan_state(ns, s["scan_state"]))
+        # written one by one: a malformed stream leaves the ones before it recorded
+        for topic, data in tick_messages(ns, tick, dropped, s, self._info.mask_source):
+            self._msg(topic, ns, data)
         return ns
 
     def _write_landmarks(self, lm: dict[str, np.ndarray], source: str) -> None:
         ns = self._time_ns(self._last_t_s)
         self._msg(Topic.LANDMARKS, ns, codecs.encode_landmarks(ns, lm, source))
-        try:
-            from learner.frames import phantom_frame
-
-            T_base_W = phantom_frame(lm["navel"], lm["left_nipple"], lm["right_nipple"])
-        except Exception:  # degenerate landmarks: record them, no frame W
-            return
-        self._static[Frame.W] = T_base_W
+        T_base_W = frame_w(lm)
+        if T_base_W is not None:
+            self._static[Frame.W] = T_base_W
 
     def _write_camera(self, cam: CameraFrame) -> None:
         ns = self._time_ns(self._last_t_s)
-        h, w = np.asarray(cam.depth_m).shape[:2]
-        self._msg(
-            Topic.CAMERA_RGB,
-            ns,
-            codecs.encode_compressed_image(
-                ns,
-                Frame.CAMERA,
-                codecs.jpeg_from_image(np.asarray(cam.rgb, dtype=np.uint8)),
-                "jpeg",
-            ),
-        )
-        self._msg(
-            Topic.CAMERA_DEPTH,
-            ns,
-            codecs.encode_compressed_image(
-                ns, Frame.CAMERA, codecs.png_from_depth(cam.depth_m), "png"
-            ),
-        )
-        self._msg(Topic.CAMERA_CALIBRATION, ns, codecs.encode_camera_calibration(ns, cam.K, w, h))
+        for topic, data in camera_messages(ns, cam):
+            self._msg(topic, ns, data)
         if cam.T_base_camera is not None:
             self._static[Frame.CAMERA] = np.asarray(cam.T_base_camera, dtype=float)
 
@@ -630,9 +498,3 @@ class Recorder:
 
 def _copy(value: Any) -> Any:
     return np.array(value, copy=True) if isinstance(value, np.ndarray) else value
-
-
-def _image_state(mask: np.ndarray) -> np.ndarray:
-    from learner.image_state import image_state
-
-    return image_state(mask)

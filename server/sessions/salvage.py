@@ -24,8 +24,7 @@ from server.errors import InvalidSession
 from server.sessions import codecs, record, schema
 from server.sessions.reader import decode_message, info_from_reader, open_reader
 from server.sessions.record import SessionEntry, SessionInfo
-from server.sessions.recorder import PART_SUFFIX
-from server.sessions.schema import Topic
+from server.sessions.schema import PART_SUFFIX, Topic
 
 
 def write_indexed(

@@ -1,7 +1,7 @@
 """The one schema source of the session file format: topic names, JSON schemas, SCHEMA_VERSION.
 
-A session is one MCAP file with JSON-encoded messages and JSON schemas (ARCHITECTURE.md, "The
-session format"). Foxglove's well-known schemas (``foxglove.CompressedImage``,
+A session is one MCAP file with JSON-encoded messages and JSON schemas (see ARCHITECTURE.md).
+Foxglove's well-known schemas (``foxglove.CompressedImage``,
 ``foxglove.PoseInFrame``, ``foxglove.FrameTransform``, ``foxglove.CameraCalibration``; field names
 and ``required`` lists as in github.com/foxglove/foxglove-sdk ``schemas/jsonschema``) are used
 wherever one exists, so Foxglove or Lichtblick show images, poses and frames without
@@ -25,6 +25,7 @@ PROFILE = ""  # no ROS profile: plain JSON messages
 METADATA_SESSION = "liverscan.session"  # final record, written by finish() or salvage
 METADATA_START = "liverscan.session_start"  # written at start, so a crash keeps what it is
 RATE_HZ = 20.0  # the application tick (paper Sec. 3.1.3)
+PART_SUFFIX = ".mcap.part"  # a recording in progress, or one cut short by a crash
 
 try:
     SOFTWARE_VERSION = _importlib_metadata.version("liverscan-studio")

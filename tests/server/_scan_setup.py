@@ -13,8 +13,14 @@ from pathlib import Path
 import numpy as np
 
 from learner.image_state import image_state
-from server.sessions import LandmarkSource, Outcome, SessionKind, SessionSource
-from server.sessions.recorder import Recorder, TickSample
+from server.sessions import (
+    LandmarkSource,
+    Outcome,
+    Recorder,
+    SessionKind,
+    SessionSource,
+    TickSample,
+)
 from sim.phantom import Phantom
 from sim.sonographer import scripted_demo
 from sim.ultrasound import UltrasoundSim

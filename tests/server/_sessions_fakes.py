@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from server.sessions.recorder import Finished, Recorder, TickSample
+from server.sessions import Finished, Recorder, TickSample
 from sim.phantom import Phantom
 
 FLANGE_OFFSET_M = 0.12  # flange sits this far behind the probe face along -z_probe

@@ -228,3 +228,30 @@ def test_cli_list_label_trim_delete_restore(
     assert "no session 'no-such-id'" in capsys.readouterr().err
     assert main(["demos", "list", *data]) == 0
     assert "1 sessions" in capsys.readouterr().out
+
+
+def test_cli_list_reads_only_and_generate_salvages_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from server.pipelines import demos
+    from server.sessions import PART_SUFFIX
+
+    done = record(tmp_path, samples(8, frames=False))
+    data = done.path.read_bytes()
+    part = done.path.with_name(f"cut{PART_SUFFIX}")
+    part.write_bytes(data[: len(data) // 2])
+    assert main(["demos", "list", "--json", "--data", str(tmp_path)]) == 0
+    out = capsys.readouterr()
+    assert [r["id"] for r in json.loads(out.out)] == [done.info.id]
+    assert f"unfinished {part}" in out.err and part.exists()
+
+    def fake(data_root: Path, *, seed: int, **_: object) -> object:
+        assert not part.exists()  # salvaged before the first demo records
+        return record(Path(data_root), samples(5, seed=seed % 1000, frames=False), seed=seed)
+
+    monkeypatch.setattr(demos, "record_scripted_demo", fake)
+    argv = ["demos", "generate", "--count", "1", "--no-camera", "--data", str(tmp_path)]
+    assert main(argv) == 0
+    assert "recovered interrupted recording" in capsys.readouterr().err
+    names = [e.path.name for e in SessionLibrary(tmp_path).list().sessions]
+    assert "cut.mcap" in names and len(names) == 3

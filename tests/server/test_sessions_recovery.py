@@ -14,8 +14,8 @@ import pytest
 from _sessions_fakes import record, samples
 
 from server.errors import RecorderError
+from server.sessions import PART_SUFFIX, Recorder
 from server.sessions.library import SessionLibrary, load_session
-from server.sessions.recorder import PART_SUFFIX, Recorder
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]

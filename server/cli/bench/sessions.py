@@ -18,9 +18,8 @@ from typing import Any
 import numpy as np
 
 from server.cli.bench import timing_summary
-from server.sessions import record, schema
+from server.sessions import PART_SUFFIX, Recorder, TickSample, record, schema
 from server.sessions.library import SessionLibrary, read_info, salvage_part
-from server.sessions.recorder import PART_SUFFIX, Recorder, TickSample
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
