@@ -99,10 +99,11 @@ def matrix_from_quat(q: ArrayLike) -> FloatArray:
         QuaternionError: wrong shape, NaN or inf, a zero quaternion.
     """
     arr = _vectors(q, 4, "quaternion (wxyz)")
-    norm = np.sqrt(np.sum(arr * arr, axis=-1, keepdims=True))
+    w, x, y, z = np.moveaxis(arr, -1, 0)
+    norm = np.sqrt(x * x + y * y + z * z + w * w)  # this order: the bits of the earlier reader
     if np.any(norm < 1e-12):
         raise QuaternionError("cannot normalise a zero quaternion")
-    w, x, y, z = np.moveaxis(arr / norm, -1, 0)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
     return np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),

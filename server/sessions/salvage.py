@@ -89,6 +89,11 @@ def quality_from_messages(
 
 
 def read_all(p: Path) -> tuple[list[Schema], dict[int, Channel], list[Message], SessionInfo]:
+    """Every schema, channel and message (in log-time order) of a finished session, and its record.
+
+    Raises:
+        InvalidSession: not a readable LiverScan session.
+    """
     with open(p, "rb") as f:
         reader = open_reader(p, f)
         info = info_from_reader(p, reader)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -243,3 +244,34 @@ def test_inline_writing_gives_the_same_file_content_as_the_writer_thread(tmp_pat
     for name in ("t_s", "T_base_probe", "wrench_raw", "image_state", "ultrasound", "liver_mask"):
         np.testing.assert_array_equal(getattr(inline, name), getattr(threaded, name), name)
     assert inline.info.ticks == threaded.info.ticks == 25
+
+
+def _matrix_from_quat_xyzw_plain(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """The scalar reader that session files were read with before the batch decoder."""
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def test_poses_read_bit_for_bit_as_with_the_plain_reader() -> None:
+    """Files written earlier load exactly as before: the batch decoder equals its plain twin."""
+    rng = np.random.default_rng(12)
+    q = rng.normal(size=(2000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.round(q, 16)  # as JSON carries them: not exactly unit
+    poses = [
+        {"position": dict(zip("xyz", rng.normal(size=3).tolist(), strict=True)),
+         "orientation": dict(zip("xyzw", row.tolist(), strict=True))}
+        for row in q
+    ]  # fmt: skip
+    got = codecs.matrices_from_poses(poses)
+    for T, row, pose in zip(got, q, poses, strict=True):
+        assert np.array_equal(T[:3, :3], _matrix_from_quat_xyzw_plain(*row))
+        assert list(T[:3, 3]) == [pose["position"][k] for k in "xyz"]
+    assert np.array_equal(codecs.matrix_from_pose(poses[0]), got[0])
