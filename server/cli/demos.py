@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from server.cli.common import TqdmProgress
+from server.cli.hints import flag_hints
 from server.errors import InvalidArgument, ServerError
 from server.sessions.library import SessionLibrary, check_session
 from server.sessions.schema import Outcome
@@ -82,31 +84,29 @@ def _library(args: argparse.Namespace) -> SessionLibrary:
     return lib
 
 
+GENERATE_FLAGS = {
+    "count": "--count",
+    "jobs": "--jobs",
+    "breathing amplitude": "--breathing-mm",
+    "unknown phantom placement": "--placement",
+    "phantom placement": "--placement",
+}
+
+
 def _generate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from server.pipelines.demos import DemosConfig, generate_demos
 
-    from server.pipelines.demos import generate_demos
-
-    try:
-        from sim.phantom import parse_placement
-
-        parse_placement(args.placement)
-    except ValueError as exc:
-        raise InvalidArgument(str(exc)) from None
-    with tqdm(total=args.count, desc="demos", unit="demo", file=sys.stderr) as bar:
-        try:
-            report = generate_demos(
-                args.data,
-                count=args.count,
-                placement=args.placement,
-                seed=args.seed,
-                jobs=args.jobs,
-                breathing_amplitude_mm=args.breathing_mm,
-                camera=not args.no_camera,
-                on_done=lambda _: bar.update(1),
-            )
-        except ServerError as exc:
-            raise InvalidArgument(str(exc)) from None
+    with flag_hints(GENERATE_FLAGS):
+        config = DemosConfig(
+            count=args.count,
+            placement=args.placement,
+            seed=args.seed,
+            jobs=args.jobs,
+            breathing_amplitude_mm=args.breathing_mm,
+            camera=not args.no_camera,
+        )
+    with TqdmProgress("demos") as bar:
+        report = generate_demos(args.data, config, progress=bar)
     out = {
         "count": len(report.paths),
         "placement": args.placement,

@@ -6,8 +6,8 @@ import argparse
 from types import ModuleType
 from typing import Any
 
+from server.cli import evaluate_scan, evaluate_seg
 from server.cli.groups import register_group
-from server.pipelines import evaluate_scan, evaluate_seg
 
 EVALUATIONS: dict[str, tuple[ModuleType, str]] = {
     "seg": (evaluate_seg, "10-fold cross-validation of the segmentation networks (Table 2)"),

@@ -10,7 +10,7 @@ import argparse
 import json
 from typing import Any
 
-from server.errors import InvalidArgument
+from server.cli.hints import flag_hints
 
 HELP = "run one autonomous liver scan (S1 initial positioning, S2 enBIP imitation)"
 
@@ -47,14 +47,19 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_run)
 
 
-def _run(args: argparse.Namespace) -> int:
-    from server.errors import ServerError
-    from server.pipelines.scan_runner import run_scan
-    from sim.errors import SimError
+SCAN_FLAGS = {
+    "strategy": "--strategy",
+    "breathing amplitude": "--breathing",
+    "breathing period": "--breathing-period",
+    "seed": "--seed",
+}
 
-    try:
-        report = run_scan(
-            args.data,
+
+def _run(args: argparse.Namespace) -> int:
+    from server.pipelines.scan_runner import ScanRunConfig, run_scan
+
+    with flag_hints(SCAN_FLAGS):
+        config = ScanRunConfig(
             model=args.model,
             strategy=args.strategy,
             placement=args.placement,
@@ -65,8 +70,7 @@ def _run(args: argparse.Namespace) -> int:
             recalibrate=args.recalibrate,
             seg_model=args.seg_model,
         )
-    except (ServerError, SimError) as exc:
-        raise InvalidArgument(str(exc)) from None
+    report = run_scan(args.data, config)
     data = report.to_json()
     if args.json:
         print(json.dumps(data))

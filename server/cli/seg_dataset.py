@@ -4,43 +4,26 @@
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
-from learner.errors import LearnerError
-from learner.seg.data import SegDatasetWriter
-from server.errors import InvalidArgument
+from server.cli.common import TqdmProgress
+from server.cli.hints import flag_hints
 from server.pipelines import seg_dataset as pipeline
-from server.pipelines.seg_dataset import FRAMES_PER_PHANTOM, KINDS
+from server.pipelines.seg_dataset import SegDatasetConfig, build_seg_dataset
+
+FLAGS = {"frames": "--frames", "dataset name": "--name"}
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.frames < 1:
-        raise InvalidArgument(f"--frames must be >= 1, got {args.frames}")
-    root = args.data / "datasets" / "seg" / args.name
-    t0 = time.perf_counter()
-    try:
-        writer = SegDatasetWriter(
-            root,
-            meta={
-                "source": "sim.ultrasound",
-                "seed": args.seed,
-                "frames": args.frames,
-                "frames_per_phantom": FRAMES_PER_PHANTOM,
-                "kinds": KINDS,
-            },
-            overwrite=args.overwrite,
+    with flag_hints(FLAGS):
+        config = SegDatasetConfig(
+            frames=args.frames, seed=args.seed, name=args.name, overwrite=args.overwrite
         )
-        counts = pipeline.generate(
-            writer, frames=args.frames, seed=args.seed, show_progress=not args.quiet
-        )
-        writer.close()
-    except LearnerError as exc:
-        raise InvalidArgument(str(exc)) from exc
-    dt = time.perf_counter() - t0
+    with TqdmProgress("seg-dataset", disable=args.quiet) as bar:
+        report = build_seg_dataset(args.data, config, progress=bar)
     print(
-        f"wrote {args.frames} frames to {root} in {dt:.1f} s: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+        f"wrote {report.frames} frames to {report.path} in {report.wall_s:.1f} s: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(report.counts.items()))
     )
     return 0
 

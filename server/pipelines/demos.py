@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from server.errors import InvalidArgument
+from server.dataroot import DataRoot
+from server.errors import BadArgument, Cancelled
+from server.pipelines.progress import CancelToken, Progress, check
 from server.sessions.library import Problem, SessionArrays, iter_sessions
 from server.sessions.recorder import CameraFrame, Finished, Recorder
 from server.sessions.schema import (
@@ -122,13 +124,13 @@ def record_scripted_demo(
         rig.close()
 
 
-def stored_camera_pose(data_root: str | Path) -> np.ndarray | None:
-    """``T_base_camera`` of the stored hand-eye calibration (``<data>/calibration/``), if any."""
+def stored_camera_pose(data_root: DataRoot | str | Path) -> np.ndarray | None:
+    """``T_base_camera`` of the stored hand-eye calibration (`DataRoot.calibration`), if any."""
+    root = data_root if isinstance(data_root, DataRoot) else DataRoot(data_root)
     try:
         from learner.scan.calibration import HandEyeCalibration
-        from server.pipelines.scan_runner import calibration_path
 
-        path = calibration_path(Path(data_root))
+        path = root.calibration
         return HandEyeCalibration.load(path).T_base_camera if path.is_file() else None
     except Exception:  # no calibration module or an unreadable file: record no camera pose
         return None
@@ -164,30 +166,72 @@ class GenerationReport:
         return self.recorded_s / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def generate_demos(
-    data_root: str | Path,
-    *,
-    count: int,
-    placement: str = "A",
-    seed: int = 0,
-    jobs: int = 1,
-    breathing_amplitude_mm: float = 0.0,
-    camera: bool = True,
-    on_done: Callable[[str], None] | None = None,
-) -> GenerationReport:
-    """Record `count` scripted demos, `jobs` at a time in worker processes.
+@dataclass(frozen=True)
+class DemosConfig:
+    """What `generate_demos` records, validated once on construction.
 
-    The estimated camera pose of a stored hand-eye calibration is recorded when there is one.
+    Attributes:
+        count: number of demos.
+        placement: phantom placement (`A`, `B` or `x_m,y_m,yaw_deg`).
+        seed: library seed; demo i uses `demo_seed(seed, i)`.
+        jobs: demos recorded at a time, in worker processes.
+        breathing_amplitude_mm: respiratory motion amplitude.
+        camera: record one RGB-D frame at the start of each demo.
 
     Raises:
-        InvalidArgument: count < 1 or jobs < 1.
+        BadArgument: a setting out of range, naming it in words.
     """
-    if count < 1 or jobs < 1:
-        raise InvalidArgument(f"count ({count}) and jobs ({jobs}) must be at least 1")
-    T_cam = stored_camera_pose(data_root)
+
+    count: int = 50
+    placement: str = "A"
+    seed: int = 0
+    jobs: int = 1
+    breathing_amplitude_mm: float = 0.0
+    camera: bool = True
+
+    def __post_init__(self) -> None:
+        from server.pipelines.scan_runner import check_placement
+
+        if self.count < 1:
+            raise BadArgument(f"count must be at least 1, got {self.count}")
+        if self.jobs < 1:
+            raise BadArgument(f"jobs must be at least 1, got {self.jobs}")
+        if not (math.isfinite(self.breathing_amplitude_mm) and self.breathing_amplitude_mm >= 0):
+            raise BadArgument(
+                f"breathing amplitude must be at least 0 mm, got {self.breathing_amplitude_mm}"
+            )
+        check_placement(self.placement)
+
+
+def generate_demos(
+    data_root: DataRoot | str | Path,
+    config: DemosConfig,
+    *,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
+) -> GenerationReport:
+    """Record `config.count` scripted demos, `config.jobs` at a time in worker processes.
+
+    The estimated camera pose of a stored hand-eye calibration is recorded when there is one.
+    `progress` is called once per demo (recorded or failed); `cancel` is checked between demos
+    (with several jobs, the demos already running finish; the ones not started are dropped).
+    Each demo is a complete session: a cancelled generation keeps the demos it finished.
+
+    Raises:
+        Cancelled: `cancel` was set.
+    """
+    root = data_root if isinstance(data_root, DataRoot) else DataRoot(data_root)
+    T_cam = stored_camera_pose(root)
     tasks = [
-        (str(data_root), placement, demo_seed(seed, i), breathing_amplitude_mm, camera, T_cam)
-        for i in range(count)
+        (
+            str(root.path),
+            config.placement,
+            demo_seed(config.seed, i),
+            config.breathing_amplitude_mm,
+            config.camera,
+            T_cam,
+        )
+        for i in range(config.count)
     ]
     t0 = time.perf_counter()
     results: list[tuple[str, float, float]] = []
@@ -196,20 +240,29 @@ def generate_demos(
     def done(task: tuple[Any, ...], get: Callable[[], tuple[str, float, float]]) -> None:
         try:
             results.append(get())
+            note = results[-1][0]
         except Exception as exc:  # one unlucky demo (unreachable pose...) must not stop the rest
             failed.append(f"demo seed {task[2]}: {type(exc).__name__}: {exc}")
-        if on_done:
-            on_done(results[-1][0] if results else "")
+            note = f"failed: {failed[-1]}"
+        if progress is not None:
+            n = len(results) + len(failed)
+            progress(n / config.count, f"demo {n}/{config.count}: {note}")
 
-    if jobs == 1:
+    if config.jobs == 1:
         for task in tasks:
+            check(cancel)
             done(task, partial(_record_one, task))
     else:
         # spawn: pybullet and torch state must not be forked
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=config.jobs, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(_record_one, t): t for t in tasks}
-            for fut in as_completed(futures):
-                done(futures[fut], fut.result)
+            try:
+                for fut in as_completed(futures):
+                    check(cancel)
+                    done(futures[fut], fut.result)
+            except Cancelled:
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
     wall = time.perf_counter() - t0
     return GenerationReport(
         paths=tuple(sorted(r[0] for r in results)),
@@ -280,7 +333,7 @@ def demo_set(
         min_ticks: shorter sessions are skipped.
 
     Raises:
-        InvalidArgument: no usable session is left.
+        BadArgument: no usable session is left.
     """
     from learner.frames import phantom_frame
     from learner.image_state import reference_image_state
@@ -332,7 +385,7 @@ def demo_set(
         frames.append(W)
     if not used:
         detail = "; ".join(map(str, problems)) or "no files given"
-        raise InvalidArgument(f"no usable demo sessions ({detail})")
+        raise BadArgument(f"no usable demo sessions ({detail})")
     states, q_r = demo_system_states(xis, [a.T_base_flange for a in used], frames)
     source = (
         f"segmentation:{segmenter}"

@@ -1,4 +1,4 @@
-"""`liverscan evaluate scan`: the paper's Table 3 and Figs. 7–11 reproduced in simulation.
+"""Autonomous scan evaluation: the paper's Table 3 and Figs. 7–11 reproduced in simulation.
 
 For each strategy, J scans differing by seed (start pose, F/T and camera noise, speckle, marker
 detection, ensemble draws) are run and recorded. Table 3: repeatability of the final position
@@ -10,40 +10,30 @@ and figures go to ``<data>/reports/scan-<UTC time>/``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from server.errors import InvalidArgument
-from server.pipelines.scan_runner import ScanReport, load_scan_model, resolve_enbip, run_scan
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--strategies", default="A,B,C,D", help="comma-separated, e.g. A,B,C,D")
-    parser.add_argument("--runs", type=int, default=10, help="scans per strategy (J, default 10)")
-    parser.add_argument(
-        "--placement", default="A", help="phantom placement: A, B or x_m,y_m,yaw_deg (default A)"
-    )
-    parser.add_argument("--breathing", type=float, default=0.0, metavar="MM", help="amplitude")
-    parser.add_argument("--breathing-period", type=float, default=4.0, metavar="S")
-    parser.add_argument("--model", default="latest", help="enBIP model id (default: latest)")
-    parser.add_argument(
-        "--seg-model",
-        default=None,
-        help="segmentation model id (default: the enBIP model's); `truth` uses the "
-        "simulator's ground-truth masks (an oracle, to evaluate the policy alone)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="run j uses seed + j")
-    parser.add_argument(
-        "--no-fig11", action="store_true", help="skip the extra placement-B scan of Fig. 11"
-    )
-    parser.add_argument("--out", type=Path, default=None, help="report folder")
+from server.dataroot import DataRoot
+from server.errors import BadArgument
+from server.pipelines.progress import CancelToken, Progress, check
+from server.pipelines.scan_runner import (
+    STRATEGIES,
+    ScanHooks,
+    ScanReport,
+    ScanRig,
+    ScanRunConfig,
+    Segment,
+    as_root,
+    load_scan_model,
+    run_scan,
+)
 
 
 def repeatability(positions: np.ndarray, quats: np.ndarray) -> tuple[float, float]:
@@ -149,91 +139,130 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(
-    data_root: Path,
-    *,
-    strategies: Sequence[str] = ("A", "B", "C", "D"),
-    runs: int = 10,
-    placement: str = "A",
-    breathing_mm: float = 0.0,
-    breathing_period_s: float = 4.0,
-    model: str = "latest",
-    seg_model: str | None = None,
-    seed: int = 0,
-    fig11: bool = True,
-    out: Path | None = None,
-    segmenter_factory: Callable[[Any], Any] | None = None,
-    progress: Callable[[str], None] | None = None,
-) -> dict[str, Any]:
-    """Run the evaluation and write the report; returns the JSON report."""
-    if runs < 1:
-        raise InvalidArgument(f"--runs must be at least 1, got {runs}")
-    strategies = [s.strip().upper() for s in strategies if s.strip()]
-    bad = [s for s in strategies if s not in ("A", "B", "C", "D")]
-    if bad or not strategies:
-        raise InvalidArgument(f"--strategies: use a comma-separated subset of A,B,C,D (got {bad})")
-    data_root = Path(data_root)
-    model_dir = resolve_enbip(data_root, model)
-    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    out = out or data_root / "reports" / f"scan-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-    all_reports: dict[str, list[ScanReport]] = {}
-    for s in strategies:
-        all_reports[s] = []
-        for j in range(runs):
-            rep = run_scan(
-                data_root,
-                model=str(model_dir),
-                strategy=s,
-                placement=placement,
-                breathing_mm=breathing_mm,
-                breathing_period_s=breathing_period_s,
-                seed=seed + j,
-                seg_model=seg_model,
-                segmenter_factory=segmenter_factory,
-                keep_trace=True,
+@dataclass(frozen=True)
+class EvaluateScanConfig:
+    """What `evaluate_scans` runs, validated once on construction.
+
+    Attributes:
+        strategies: observation strategies to compare, a subset of A–D (any case).
+        runs: scans per strategy (J); run j uses seed `seed + j`.
+        placement, breathing_mm, breathing_period_s, model, seg_model: as in
+            `ScanRunConfig`, for every run.
+        fig11: add one scan at the other placement (A or B) for Fig. 11.
+        out: report folder (default `<data>/reports/scan-<UTC time>/`).
+
+    Raises:
+        BadArgument: a setting out of range, naming it in words.
+    """
+
+    strategies: tuple[str, ...] = STRATEGIES
+    runs: int = 10
+    placement: str = "A"
+    breathing_mm: float = 0.0
+    breathing_period_s: float = 4.0
+    model: str = "latest"
+    seg_model: str | None = None
+    seed: int = 0
+    fig11: bool = True
+    out: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.runs < 1:
+            raise BadArgument(f"runs must be at least 1, got {self.runs}")
+        strategies = tuple(s.strip().upper() for s in self.strategies if s.strip())
+        bad = [s for s in strategies if s not in STRATEGIES]
+        if bad or not strategies:
+            raise BadArgument(
+                f"strategies must be a subset of A, B, C and D, got {list(self.strategies)}"
             )
+        object.__setattr__(self, "strategies", strategies)
+        self.scan(strategies[0], 0)  # the per-run options are checked once, here
+
+    def scan(self, strategy: str, run: int, *, placement: str | None = None) -> ScanRunConfig:
+        """The configuration of run `run` of `strategy` (seed `seed + run`)."""
+        return ScanRunConfig(
+            model=self.model,
+            strategy=strategy,
+            placement=self.placement if placement is None else placement,
+            breathing_mm=self.breathing_mm,
+            breathing_period_s=self.breathing_period_s,
+            seed=self.seed + run,
+            seg_model=self.seg_model,
+            keep_trace=True,
+        )
+
+
+def evaluate_scans(
+    root: DataRoot | str | Path,
+    config: EvaluateScanConfig,
+    *,
+    segmenter_factory: Callable[[ScanRig], Segment] | None = None,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
+) -> dict[str, Any]:
+    """Run the evaluation and write the report; returns the JSON report.
+
+    `progress` gets one report per finished scan; `cancel` is honoured at every scan tick (the
+    running scan retracts) and between scans. The report folder is written only once every
+    scan is done, so a cancelled evaluation leaves its recorded sessions and no report.
+
+    Raises:
+        NotFound: no such enBIP model.  Cancelled: `cancel` was set.
+    """
+    data = as_root(root)
+    model_dir = data.enbip_model(config.model)
+    hooks = ScanHooks(segmenter_factory=segmenter_factory)
+    extra_scans = 1 if config.fig11 else 0
+    total = len(config.strategies) * config.runs + extra_scans
+    done = 0
+
+    def one(scan_config: ScanRunConfig) -> ScanReport:
+        nonlocal done
+        scan_config = replace(scan_config, model=str(model_dir))
+        rep = run_scan(data, scan_config, hooks=hooks, cancel=cancel)
+        check(cancel)
+        done += 1
+        return rep
+
+    all_reports: dict[str, list[ScanReport]] = {}
+    for s in config.strategies:
+        all_reports[s] = []
+        for j in range(config.runs):
+            rep = one(config.scan(s, j))
             all_reports[s].append(rep)
             if progress:
                 progress(
-                    f"strategy {s} run {j + 1}/{runs}: {rep.outcome}, steps {rep.inference_steps}"
-                    f", plane {rep.plane_error_mm:.1f} mm / {rep.plane_error_deg:.1f}°, "
-                    f"{rep.wall_s:.0f} s"
+                    done / total,
+                    f"strategy {s} run {j + 1}/{config.runs}: {rep.outcome}, steps "
+                    f"{rep.inference_steps}, plane {rep.plane_error_mm:.1f} mm / "
+                    f"{rep.plane_error_deg:.1f}°, {rep.wall_s:.0f} s",
                 )
     extra: dict[str, ScanReport] = {}
-    if fig11:
-        other = "B" if placement.upper() != "B" else "A"
-        extra[other] = run_scan(
-            data_root,
-            model=str(model_dir),
-            strategy=strategies[0],
-            placement=other,
-            breathing_mm=breathing_mm,
-            breathing_period_s=breathing_period_s,
-            seed=seed,
-            seg_model=seg_model,
-            segmenter_factory=segmenter_factory,
-            keep_trace=True,
-        )
+    if config.fig11:
+        other = "B" if config.placement.upper() != "B" else "A"
+        extra[other] = one(config.scan(config.strategies[0], 0, placement=other))
         if progress:
-            progress(f"placement {other} for Fig. 11: {extra[other].outcome}")
+            progress(done / total, f"placement {other} for Fig. 11: {extra[other].outcome}")
     table = {s: summarise(r) for s, r in all_reports.items()}
     meta: dict[str, Any] = {
         "model": model_dir.name,
         "seg_model": next(
-            (r.seg_model for reps in all_reports.values() for r in reps), seg_model or ""
+            (r.seg_model for reps in all_reports.values() for r in reps), config.seg_model or ""
         ),
-        "placement": placement,
-        "breathing_mm": breathing_mm,
-        "breathing_period_s": breathing_period_s,
-        "runs": runs,
-        "seed": seed,
+        "placement": config.placement,
+        "breathing_mm": config.breathing_mm,
+        "breathing_period_s": config.breathing_period_s,
+        "runs": config.runs,
+        "seed": config.seed,
     }
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    out = config.out or data.report(f"scan-{stamp}")
+    out.mkdir(parents=True, exist_ok=True)
     scan_model, _ = load_scan_model(model_dir)
     from server.pipelines.figures import write_figures
 
     meta["figures"] = [
-        str(p) for p in write_figures(out, scan_model, all_reports, placement, extra)
+        str(p) for p in write_figures(out, scan_model, all_reports, config.placement, extra)
     ]
     report = {
         **meta,
@@ -242,44 +271,26 @@ def evaluate(
         "extra_placement": {k: v.to_json() for k, v in extra.items()},
         "runs_detail": {s: [r.to_json() for r in reps] for s, reps in all_reports.items()},
     }
-    (out / "report.json").write_text(json.dumps(_clean(report), indent=2))
+    (out / "report.json").write_text(json.dumps(clean(report), indent=2))
     (out / "report.md").write_text(markdown(table, meta))
     return report
 
 
-def _clean(v: Any) -> Any:
+def short_report(report: dict[str, Any]) -> dict[str, Any]:
+    """The report without per-run detail and session lists (what the command prints)."""
+    short = {k: v for k, v in report.items() if k not in ("runs_detail", "extra_placement")}
+    short["table3"] = {
+        s: {k: v for k, v in row.items() if k != "sessions"} for s, row in short["table3"].items()
+    }
+    return clean(short)
+
+
+def clean(v: Any) -> Any:
+    """JSON-safe copy: NaN and infinities become None."""
     if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
+        return {k: clean(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
+        return [clean(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
-
-
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    from server.errors import ServerError
-    from sim.errors import SimError
-
-    progress = None if args.json else (lambda m: print(m, flush=True))
-    try:
-        report = evaluate(
-            args.data,
-            strategies=args.strategies.split(","),
-            runs=args.runs,
-            placement=args.placement,
-            breathing_mm=args.breathing,
-            breathing_period_s=args.breathing_period,
-            model=args.model,
-            seg_model=args.seg_model,
-            seed=args.seed,
-            fig11=not args.no_fig11,
-            out=args.out,
-            progress=progress,
-        )
-    except (ServerError, SimError) as exc:
-        raise InvalidArgument(str(exc)) from None
-    short = {k: v for k, v in report.items() if k not in ("runs_detail", "extra_placement")}
-    for row in short["table3"].values():
-        row.pop("sessions", None)
-    return _clean(short)

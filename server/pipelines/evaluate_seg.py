@@ -1,20 +1,20 @@
-"""`liverscan evaluate seg`: k-fold cross-validation of both networks, the paper's Table 2.
+"""Segmentation evaluation: k-fold cross-validation of both networks, the paper's Table 2.
 
 For each fold the held-out frames are the test set; the other frames are split again (90/10,
 seeded) into training and early-stopping validation frames. Reports mIoU, Dice, Acc, Spe, Sen
 as mean ± std over the folds, and segmentation latency per 256×256 frame (median ± std over
 many batch-size-1 calls of `Segmenter.predict`). Writes `table2.md`, `table2.json` and
 `fig5.png` (frame, ground truth, both predictions; like the paper's Fig. 5) under
-`<data>/reports/seg-table2-<version>/`. With `--models` the same table is made for trained
-models on a dataset they were not trained on, without training.
+`<data>/reports/seg-table2-<version>/`. Given trained models, the same table is made for them
+on a dataset they were not trained on, without training.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+import math
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -23,18 +23,23 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.seg.data import SegData
-from learner.seg.infer import Segmenter, param_count
+from learner.seg.data import AugmentConfig, SegData, load_dataset
+from learner.seg.infer import Segmenter, load_model, param_count
 from learner.seg.metrics import confusion, metrics_from_confusion
-from learner.seg.train import TrainResult, evaluate, fit, predict_masks, split_indices
-from server.errors import InvalidArgument
-from server.pipelines.train_seg import (
-    add_training_arguments,
-    config_from_args,
-    load_frames,
-    load_named_model,
+from learner.seg.train import (
+    EpochLog,
+    TrainConfig,
+    TrainResult,
+    evaluate,
+    fit,
+    predict_masks,
+    split_indices,
 )
+from server.dataroot import DataRoot
+from server.errors import BadArgument
+from server.pipelines.progress import CancelToken, Progress, check
 
+ARCHS = ("uvmunet", "unet")
 METRICS = ("miou", "dice", "acc", "spe", "sen")
 LABELS = {"miou": "mIoU", "dice": "Dice", "acc": "Acc", "spe": "Spe", "sen": "Sen"}
 PAPER = {  # Table 2 of the paper (RTX 4060 laptop GPU)
@@ -67,31 +72,6 @@ def time_segmenter(seg: Segmenter, frames: np.ndarray, runs: int) -> list[float]
         seg.predict(frames[i % len(frames)])
         samples.append(time.perf_counter() - t0)
     return samples
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--folds", type=int, default=10, help="cross-validation folds (default 10)")
-    p.add_argument(
-        "--archs",
-        default="uvmunet,unet",
-        help="comma-separated networks to evaluate (default uvmunet,unet)",
-    )
-    p.add_argument(
-        "--latency-runs",
-        type=int,
-        default=100,
-        help="batch-size-1 calls timed per network (default 100)",
-    )
-    p.add_argument(
-        "--models",
-        metavar="ID[,ID]",
-        default=None,
-        help="evaluate these trained models (names under <data>/models/ or folders, one per "
-        "network) instead of training: every frame of --dataset is a test frame, in --folds "
-        "parts for the mean ± std; use a dataset the models were not trained on (e.g. "
-        "`liverscan seg-dataset --seed 11 --name heldout`)",
-    )
-    add_training_arguments(p)
 
 
 def _summary(values: list[float]) -> dict[str, float]:
@@ -138,7 +118,8 @@ def _markdown(result: dict[str, Any], archs: list[str], meta: dict[str, Any]) ->
             else f"{meta['epochs']} epochs at most per fold; "
         )
         + f"latency = batch-size-1 `Segmenter.predict` on this CPU with "
-        f"{meta['threads']} threads (median ± std). Command: `{meta['command']}`.",
+        f"{meta['threads']} threads (median ± std)."
+        + (f" Command: `{meta['command']}`." if meta.get("command") else ""),
         "",
         "| Network | mIoU | Dice | Acc | Spe | Sen | Latency (ms) | Params |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -159,82 +140,199 @@ def _markdown(result: dict[str, Any], archs: list[str], meta: dict[str, Any]) ->
     return "\n".join(lines) + "\n"
 
 
-def _frames_and_folds(args: argparse.Namespace) -> tuple[SegData, list[np.ndarray]]:
-    """The dataset's frames and their seeded `--folds` index sets."""
-    data = load_frames(args)
-    if not 2 <= args.folds <= len(data) // 2:
-        raise InvalidArgument(f"--folds must be in [2, {len(data) // 2}] for {len(data)} frames")
-    return data, split_indices(len(data), folds=args.folds, seed=args.seed)
+@dataclass(frozen=True)
+class EvaluateSegConfig:
+    """What `evaluate_segmentation` runs, validated once on construction.
+
+    Attributes:
+        dataset: dataset name under `<data>/datasets/seg/` or a folder.
+        frames: use only the first N frames (None: all).
+        folds: cross-validation folds (k); at most half the frames.
+        archs: networks to train and evaluate, a subset of `ARCHS`.
+        models: trained models (names under `<data>/models/` or folders, one per network) to
+            test instead of training: every frame is a test frame, in `folds` parts for the
+            mean ± std; use a dataset the models were not trained on.
+        latency_runs: batch-size-1 calls timed per network.
+        epochs, batch_size, lr, patience, unet_base, augment, seed, threads: training options
+            per fold (`learner.seg.train.TrainConfig`); `seed` also seeds the folds.
+        command: the command line that asked for this, quoted in the report.
+
+    Raises:
+        BadArgument: a setting out of range, naming it in words.
+    """
+
+    dataset: str = "default"
+    frames: int | None = None
+    folds: int = 10
+    archs: tuple[str, ...] = ARCHS
+    models: tuple[str, ...] | None = None
+    latency_runs: int = 100
+    epochs: int = 15
+    batch_size: int = 8
+    lr: float = 2e-3
+    patience: int = 4
+    unet_base: int = 16
+    augment: bool = True
+    seed: int = 0
+    threads: int = 2
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        archs = tuple(a.strip() for a in self.archs if a.strip())
+        bad = [a for a in archs if a not in ARCHS]
+        if bad or not archs:
+            raise BadArgument(f"unknown network(s) {bad}: use uvmunet and/or unet")
+        object.__setattr__(self, "archs", archs)
+        if self.models is not None:
+            models = tuple(m.strip() for m in self.models if m.strip())
+            if not models:
+                raise BadArgument("models: name at least one trained model")
+            object.__setattr__(self, "models", models)
+        if self.frames is not None and self.frames < 4:
+            raise BadArgument(f"frames must be at least 4, got {self.frames}")
+        if self.folds < 2:
+            raise BadArgument(f"folds must be at least 2, got {self.folds}")
+        for name in ("latency_runs", "epochs", "batch_size", "threads", "unet_base"):
+            if getattr(self, name) < 1:
+                words = name.replace("_", " ")
+                raise BadArgument(f"{words} must be at least 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.lr) and self.lr > 0.0):
+            raise BadArgument(f"learning rate must be positive, got {self.lr}")
+        if self.patience < 0:
+            raise BadArgument(f"patience must be at least 0, got {self.patience}")
+
+    def train_config(self, arch: str) -> TrainConfig:
+        """The training options of one fold's network."""
+        return TrainConfig(
+            arch="unet" if arch == "unet" else "uvmunet",
+            options={"base": self.unet_base} if arch == "unet" else {},
+            epochs=self.epochs,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            patience=self.patience,
+            seed=self.seed,
+            augment=AugmentConfig() if self.augment else None,
+            threads=self.threads,
+        )
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    if args.models is not None:
-        return _run_models(args)
-    archs = [a.strip() for a in args.archs.split(",") if a.strip()]
-    bad = [a for a in archs if a not in ("uvmunet", "unet")]
-    if bad or not archs:
-        raise InvalidArgument(f"--archs: unknown network(s) {bad}; use uvmunet and/or unet")
-    data, folds = _frames_and_folds(args)
+def evaluate_segmentation(
+    root: DataRoot | str | Path,
+    config: EvaluateSegConfig,
+    *,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
+) -> dict[str, Any]:
+    """Table 2: train and test per fold, or test `config.models`; write the report folder.
+
+    `progress` is called after every epoch of every fold and network (and once per tested
+    model); `cancel` is checked as often. The report is written only at the end.
+
+    Raises:
+        NotFound: no such dataset or model.  BadArgument: too few frames for the folds, or
+        two models of one network.  Cancelled: `cancel` was set.
+    """
+    data_root = root if isinstance(root, DataRoot) else DataRoot(root)
+    if config.models is not None:
+        return _test_models(data_root, config, progress, cancel)
+    data, folds = _frames_and_folds(data_root, config)
+    archs = list(config.archs)
     t_start = time.perf_counter()
     per_fold: dict[str, list[dict[str, float]]] = {a: [] for a in archs}
     last: dict[str, TrainResult] = {}
+    parts = len(folds) * len(archs)
+    test = data
     for k, test_idx in enumerate(folds):
         rest = np.setdiff1d(np.arange(len(data)), test_idx)
-        rest = np.random.default_rng([args.seed, k]).permutation(rest)
+        rest = np.random.default_rng([config.seed, k]).permutation(rest)
         n_val = max(1, len(rest) // 10)
         val, train = data.subset(np.sort(rest[:n_val])), data.subset(np.sort(rest[n_val:]))
         test = data.subset(test_idx)
-        for arch in archs:
+        for i, arch in enumerate(archs):
+            part = k * len(archs) + i
+            label = f"fold {k + 1}/{len(folds)} {arch}"
+
+            def epoch_done(log: EpochLog, part: int = part, label: str = label) -> None:
+                check(cancel)
+                if progress is not None:
+                    share = min((log.epoch + 1) / config.epochs, 1.0)
+                    progress(
+                        (part + share) / parts,
+                        f"{label}: epoch {log.epoch + 1}, val Dice {log.val_dice:.4f}",
+                    )
+
             t0 = time.perf_counter()
-            res = fit(train, val, config=config_from_args(args, arch))
+            check(cancel)
+            res = fit(train, val, config=config.train_config(arch), progress=epoch_done)
             m = evaluate(res.model, test).as_dict()
             per_fold[arch].append(m)
             last[arch] = res
-            print(
-                f"fold {k + 1}/{args.folds} {arch}: Dice {m['dice']:.4f} mIoU {m['miou']:.4f} "
-                f"({len(res.history)} epochs, {time.perf_counter() - t0:.0f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
+            if progress is not None:
+                progress(
+                    (part + 1) / parts,
+                    f"{label}: Dice {m['dice']:.4f} mIoU {m['miou']:.4f} "
+                    f"({len(res.history)} epochs, {time.perf_counter() - t0:.0f} s)",
+                )
     nets = {a: last[a].model for a in archs}
-    return _report(args, data, test, per_fold, nets, t_start, {"epochs": args.epochs})
+    return _report(
+        data_root, config, data, test, per_fold, nets, t_start, {"epochs": config.epochs}
+    )
 
 
-def _run_models(args: argparse.Namespace) -> dict[str, Any]:
+def _frames_and_folds(
+    root: DataRoot, config: EvaluateSegConfig
+) -> tuple[SegData, list[np.ndarray]]:
+    """The dataset's frames and their seeded index sets, one per fold."""
+    data = load_dataset(root.seg_dataset(config.dataset))
+    if config.frames is not None:
+        data = data.subset(np.arange(min(config.frames, len(data))))
+    if not 2 <= config.folds <= len(data) // 2:
+        raise BadArgument(
+            f"folds must lie in [2, {len(data) // 2}] for {len(data)} frames, got {config.folds}"
+        )
+    return data, split_indices(len(data), folds=config.folds, seed=config.seed)
+
+
+def _test_models(
+    root: DataRoot,
+    config: EvaluateSegConfig,
+    progress: Progress | None,
+    cancel: CancelToken | None,
+) -> dict[str, Any]:
     """The table for trained models on a dataset: nothing is trained, every frame is tested."""
+    assert config.models is not None
     nets: dict[str, nn.Module] = {}
     names: list[str] = []
-    for ident in (m.strip() for m in args.models.split(",")):
-        if not ident:
-            continue
-        path, model, meta = load_named_model(args.data, ident, "--models")
+    for ident in config.models:
+        path = root.seg_model(ident)
+        model, meta = load_model(path)
         arch = str(meta.get("arch"))
         if arch in nets:
-            raise InvalidArgument(f"--models: two {arch} models; give one per network")
+            raise BadArgument(f"models: two {arch} models; give one per network")
         nets[arch] = model
         names.append(path.name)
-    if not nets:
-        raise InvalidArgument("--models: name at least one trained model")
-    data, folds = _frames_and_folds(args)
-    torch.set_num_threads(args.threads)
+    data, folds = _frames_and_folds(root, config)
+    torch.set_num_threads(config.threads)
     t_start = time.perf_counter()
     per_fold: dict[str, list[dict[str, float]]] = {}
-    for arch, model in nets.items():
+    for i, (arch, model) in enumerate(nets.items()):
+        check(cancel)
         pred = predict_masks(model, data.images)
         per_fold[arch] = [
             metrics_from_confusion(confusion(pred[idx], data.masks[idx])).as_dict() for idx in folds
         ]
         dice = _summary([f["dice"] for f in per_fold[arch]])
-        print(
-            f"{arch}: Dice {dice['mean']:.4f} ± {dice['std']:.4f} on {len(data)} frames",
-            file=sys.stderr,
-            flush=True,
-        )
-    return _report(args, data, data, per_fold, nets, t_start, {"models": names})
+        if progress is not None:
+            progress(
+                (i + 1) / len(nets),
+                f"{arch}: Dice {dice['mean']:.4f} ± {dice['std']:.4f} on {len(data)} frames",
+            )
+    return _report(root, config, data, data, per_fold, nets, t_start, {"models": names})
 
 
 def _report(
-    args: argparse.Namespace,
+    root: DataRoot,
+    config: EvaluateSegConfig,
     data: SegData,
     test: SegData,
     per_fold: dict[str, list[dict[str, float]]],
@@ -249,7 +347,7 @@ def _report(
     for arch in archs:
         entry: dict[str, Any] = {m: _summary([f[m] for f in per_fold[arch]]) for m in METRICS}
         seg = Segmenter(nets[arch], {"arch": arch, "input_size": 256})
-        samples_ms = np.asarray(time_segmenter(seg, frames, args.latency_runs)) * 1e3
+        samples_ms = np.asarray(time_segmenter(seg, frames, config.latency_runs)) * 1e3
         entry.update(
             {
                 "latency_ms_median": float(np.median(samples_ms)),
@@ -261,17 +359,17 @@ def _report(
         )
         result[arch] = entry
     version = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    folder = args.data / "reports" / f"seg-table2-{version}"
+    folder = root.report(f"seg-table2-{version}")
     folder.mkdir(parents=True, exist_ok=True)
     meta = {
-        "folds": args.folds,
+        "folds": config.folds,
         "frames": len(data),
-        "dataset": str(args.dataset),
+        "dataset": str(config.dataset),
         **how,
-        "threads": args.threads,
-        "seed": args.seed,
+        "threads": config.threads,
+        "seed": config.seed,
         "minutes": round((time.perf_counter() - t_start) / 60.0, 2),
-        "command": "liverscan " + " ".join(sys.argv[1:]) if sys.argv else "",
+        "command": config.command,
     }
     (folder / "table2.json").write_text(
         json.dumps({**result, "meta": meta, "paper": PAPER}, indent=2)
@@ -285,7 +383,7 @@ def _report(
     _figure(folder / "fig5.png", test.subset(pick), {a: p[pick] for a, p in preds.items()})
     return {
         **{a: {k: v for k, v in result[a].items() if k != "folds"} for a in archs},
-        "folds": args.folds,
+        "folds": config.folds,
         "frames": len(data),
         "minutes": meta["minutes"],
         "report": str(folder),

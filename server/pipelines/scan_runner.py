@@ -1,4 +1,4 @@
-"""Run one autonomous scan on a `SimRig`, recorded as a session (the studio calls this too).
+"""Run one autonomous scan on a simulated rig, recorded as a session (the studio calls this too).
 
 `run_scan` composes the lab (`sim`) and the policy (`learner.scan`): it reuses (or runs) the
 hand-eye calibration, loads the enBIP and segmentation models, moves the arm to a seeded start
@@ -22,12 +22,13 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from learner.enbip import EnBIP
 from learner.manifold import quat_from_matrix
+from learner.rig import Rig, RigObservation
 from learner.scan import (
     HandEyeCalibration,
     MarkerSpec,
@@ -42,28 +43,32 @@ from learner.scan import (
     calibrate,
     calibration_poses,
 )
-from server.errors import ServerError
+from server.dataroot import CALIBRATION_FILE, ENBIP_FILE, ENBIP_META, ENBIP_PREFIX, DataRoot
+from server.errors import BadArgument, Cancelled, Unavailable
+from server.pipelines.progress import CancelToken, Progress
+
+if TYPE_CHECKING:
+    from sim.phantom import Phantom
 
 PLANE_TOL_MM = 5.0
 PLANE_TOL_DEG = 5.0
-ENBIP_PREFIX = "enbip-"
-ENBIP_FILE = "model.npz"
-ENBIP_META = "meta.json"
-CALIBRATION_FILE = "hand_eye.json"
 START_JITTER_M = 0.015  # seeded offset of the start pose from home, per axis
 CLEAR_VIEW_M = (0.02, 0.14, 0.06)  # probe parking spot that keeps the arm out of the camera's view
 FIG7_PHASES = (0.2, 0.4, 0.6, 0.8)
+PROGRESS_EVERY_TICKS = 20  # one progress report per second of scan time
+TRUTH_MASKS = "truth"
+STRATEGIES = tuple(s.value for s in Strategy)
 
 Segment = Callable[[np.ndarray], np.ndarray]
 
 
-class ScanSetupError(ServerError):
-    """A model, calibration or option the scan needs is missing or wrong."""
+class ScanSetupError(Unavailable):
+    """A model or calibration the scan needs is missing or cannot be loaded."""
 
 
-class ScanInterrupted(ServerError):
-    """Raised by `run_scan`'s `on_tick` to end the scan at once, without retracting (the
-    studio's emergency stop); `run_scan` keeps the recording, finished with this outcome.
+class ScanInterrupted(Cancelled):
+    """Raised by `ScanHooks.on_tick` to end the scan at once, without retracting (the studio's
+    emergency stop); `run_scan` keeps the recording, finished with this outcome.
 
     Args:
         outcome: the reported outcome, e.g. `emergency_stop`.
@@ -76,37 +81,145 @@ class ScanInterrupted(ServerError):
         self.message = message
 
 
+# ---- the rig a simulated scan needs ------------------------------------------------------------
+
+
+class ScanObservation(RigObservation, Protocol):
+    """A rig observation plus the simulator's ground-truth liver mask (`truth_masks` only)."""
+
+    @property
+    def liver_mask_truth(self) -> np.ndarray:
+        """(256, 256) bool mask of the liver in the current frame."""
+        ...
+
+
+class ScanRig(Rig, Protocol):
+    """The `learner.rig.Rig` Protocol plus what only a simulated lab has: the phantom (its
+    placement and ground-truth standard plane) and the true camera pose. The policy sees the
+    `Rig` part only; the truth goes into the report's figures."""
+
+    @property
+    def phantom(self) -> Phantom: ...
+
+    @property
+    def T_base_camera_truth(self) -> np.ndarray:
+        """(4, 4) the camera's true pose in the base frame."""
+        ...
+
+    def observe(self) -> ScanObservation: ...
+
+    def tick(self) -> ScanObservation: ...
+
+    def close(self) -> None: ...
+
+
+# ---- what one scan is asked to do ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ScanRunConfig:
+    """The options of one scan, validated once on construction.
+
+    Attributes:
+        model: enBIP model id, folder or `latest`.
+        strategy: observation strategy A–D (Sec. 3.3.2); any case.
+        placement: phantom placement `A`, `B` or `x_m,y_m,yaw_deg`.
+        breathing_mm: respiratory motion amplitude; `breathing_period_s` its period.
+        seed: seeds every noise source: the rig (F/T, camera, speckle, IK), the start pose and
+            the enBIP ensemble.
+        record: record the scan as a session.
+        recalibrate: run the hand-eye calibration even if one is stored.
+        seg_model: segmentation model id/folder (None: the one the enBIP model was trained
+            with, else the newest; `truth`: the simulator's ground-truth masks, an oracle).
+        seg_threads: torch threads of the segmentation network (see `load_segmenter`).
+        keep_trace: keep per-tick series in the report (for figures).
+        policy: scan parameters (default: the paper's, with `strategy`).
+
+    Raises:
+        BadArgument: an option out of range, naming it.
+    """
+
+    model: str = "latest"
+    strategy: str = "A"
+    placement: str = "A"
+    breathing_mm: float = 0.0
+    breathing_period_s: float = 4.0
+    seed: int = 0
+    record: bool = True
+    recalibrate: bool = False
+    seg_model: str | None = None
+    seg_threads: int = 1
+    keep_trace: bool = False
+    policy: ScanConfig | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        strategy = str(self.strategy).strip().upper()
+        if strategy not in STRATEGIES:
+            raise BadArgument(f"strategy must be one of A, B, C or D, got {self.strategy!r}")
+        object.__setattr__(self, "strategy", strategy)
+        check_placement(self.placement)
+        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
+            raise BadArgument(
+                f"breathing amplitude must lie in [0, 30] mm, got {self.breathing_mm}"
+            )
+        if not (math.isfinite(self.breathing_period_s) and self.breathing_period_s > 0.0):
+            raise BadArgument(
+                f"breathing period must be a positive number of seconds, got "
+                f"{self.breathing_period_s}"
+            )
+        if not 0 <= self.seed < 2**32:
+            raise BadArgument(f"seed must lie in [0, 2^32), got {self.seed}")
+        if self.seg_threads < 1:
+            raise BadArgument(f"segmentation threads must be at least 1, got {self.seg_threads}")
+
+    def scan_config(self) -> ScanConfig:
+        """The policy's parameters, with this run's strategy."""
+        strategy = Strategy(self.strategy)
+        cfg = self.policy or ScanConfig(strategy=strategy, clear_view_position_m=CLEAR_VIEW_M)
+        return cfg if cfg.strategy is strategy else replace(cfg, strategy=strategy)
+
+
+def check_placement(placement: str) -> None:
+    """Raise BadArgument (in the simulator's words) unless `placement` names a placement."""
+    from sim.errors import PlacementError
+    from sim.phantom import parse_placement
+
+    try:
+        parse_placement(placement)
+    except PlacementError as exc:
+        raise BadArgument(str(exc)) from None
+
+
+@dataclass(frozen=True)
+class ScanHooks:
+    """What a caller watching a scan live (the studio) or standing in for a part (tests) plugs
+    into `run_scan`; every hook is optional.
+
+    Attributes:
+        on_tick: called with each observation and its report; it may raise `ScanInterrupted`
+            to end the scan at once (the recording is kept).
+        on_policy: called once with the policy before its first step (the studio reads the
+            planned S1 path and the enBIP prediction from it, read-only).
+        segmenter_factory: builds the segmentation function from the rig instead of loading
+            a stored model (tests use a stand-in; the commands never pass one).
+    """
+
+    on_tick: Callable[[ScanObservation, TickReport], None] | None = None
+    on_policy: Callable[[ScanPolicy], None] | None = None
+    segmenter_factory: Callable[[ScanRig], Segment] | None = None
+
+
+def as_root(root: DataRoot | str | Path) -> DataRoot:
+    """`root` as a DataRoot (callers may pass the folder)."""
+    return root if isinstance(root, DataRoot) else DataRoot(root)
+
+
 # ---- models ----------------------------------------------------------------------------------
 
 
-def enbip_dirs(data_root: Path) -> list[Path]:
-    """Trained enBIP model folders, oldest first."""
-    root = Path(data_root) / "models"
-    if not root.is_dir():
-        return []
-    found = [p for p in root.glob(f"{ENBIP_PREFIX}*") if (p / ENBIP_FILE).is_file()]
-    return sorted(found, key=lambda p: p.name)
-
-
-def resolve_enbip(data_root: Path, model: str = "latest") -> Path:
-    """The folder of enBIP model `model` (an id, a folder, or `latest`).
-
-    Raises:
-        ScanSetupError: no such model.
-    """
-    if model in ("", "latest"):
-        dirs = enbip_dirs(data_root)
-        if not dirs:
-            raise ScanSetupError(
-                f"no enBIP model under {Path(data_root) / 'models'}; train one with "
-                "`liverscan train enbip` (or `liverscan bootstrap`)"
-            )
-        return dirs[-1]
-    for cand in (Path(model), Path(data_root) / "models" / model):
-        if (cand / ENBIP_FILE).is_file():
-            return cand
-    known = ", ".join(p.name for p in enbip_dirs(data_root)) or "none"
-    raise ScanSetupError(f"no enBIP model {model!r} (known: {known})")
+def enbip_dirs(data_root: DataRoot | str | Path) -> list[Path]:
+    """Trained enBIP model folders, oldest first (`DataRoot.enbip_models`)."""
+    return as_root(data_root).enbip_models()
 
 
 def load_scan_model(folder: Path) -> tuple[ScanModel, dict[str, Any]]:
@@ -117,20 +230,17 @@ def load_scan_model(folder: Path) -> tuple[ScanModel, dict[str, Any]]:
     return model, meta
 
 
-TRUTH_MASKS = "truth"
-
-
-def truth_masks(rig: Any) -> Segment:
+def truth_masks(rig: ScanRig) -> Segment:
     """The simulator's ground-truth liver mask of the current frame, in place of a network.
 
-    An oracle for evaluating the policy apart from segmentation (`--seg-model truth`); a real
-    probe has no such mask.
+    An oracle for evaluating the policy apart from segmentation (segmentation model `truth`);
+    a real probe has no such mask.
     """
     return lambda frame: rig.observe().liver_mask_truth
 
 
 def load_segmenter(
-    data_root: Path, seg_model: str | None, *, threads: int = 1
+    data_root: DataRoot | str | Path, seg_model: str | None, *, threads: int = 1
 ) -> tuple[Segment, str]:
     """`(segment, id)` for a segmentation model id/folder, or the newest one for None/latest.
 
@@ -138,18 +248,12 @@ def load_segmenter(
     UI threads of the studio (see `liverscan bench seg`); a headless scan may use two.
 
     Raises:
-        ScanSetupError: no model to load.
+        NotFound: no such model.  ScanSetupError: the model cannot be loaded.
     """
-    from learner.seg.infer import Segmenter, SegModelError, latest_model
+    from learner.seg.infer import Segmenter, SegModelError
 
-    models = Path(data_root) / "models"
+    path = as_root(data_root).seg_model(seg_model)
     try:
-        if seg_model in (None, "", "latest"):
-            path = latest_model(models)
-        else:
-            path = Path(seg_model)
-            if not path.exists():
-                path = models / str(seg_model)
         seg = Segmenter.load(path, threads=threads)
     except SegModelError as exc:
         raise ScanSetupError(str(exc)) from None
@@ -159,8 +263,9 @@ def load_segmenter(
 # ---- hand-eye calibration ----------------------------------------------------------------------
 
 
-def calibration_path(data_root: Path) -> Path:
-    return Path(data_root) / "calibration" / CALIBRATION_FILE
+def calibration_path(data_root: DataRoot | str | Path) -> Path:
+    """The stored hand-eye calibration file (`DataRoot.calibration`)."""
+    return as_root(data_root).calibration
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -170,10 +275,20 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return dp, math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
 
 
-def run_calibration(rig: Any, *, seed: int = 0, n_poses: int = 30) -> HandEyeCalibration:
-    """Eye-to-hand calibration on a SimRig: mount the flange marker, visit poses, solve AX = XB."""
-    from sim.calib_target import CalibrationTarget
+def run_calibration(rig: ScanRig, *, seed: int = 0, n_poses: int = 30) -> HandEyeCalibration:
+    """Eye-to-hand calibration on a SimRig: mount the flange marker, visit poses, solve AX = XB.
 
+    Raises:
+        ScanSetupError: `rig` is not the simulated lab (the marker is a simulated body).
+    """
+    from sim.calib_target import CalibrationTarget
+    from sim.rig import SimRig
+
+    if not isinstance(rig, SimRig):
+        raise ScanSetupError(
+            "no stored hand-eye calibration, and this rig cannot run one: calibrate on the "
+            "simulated lab first"
+        )
     target = CalibrationTarget(rig)
     try:
         R0 = rig.observe().T_base_probe[:3, :3]
@@ -191,15 +306,15 @@ def run_calibration(rig: Any, *, seed: int = 0, n_poses: int = 30) -> HandEyeCal
 
 
 def load_or_calibrate(
-    data_root: Path, rig: Any, *, recalibrate: bool = False, seed: int = 0
+    data_root: DataRoot | str | Path, rig: ScanRig, *, recalibrate: bool = False, seed: int = 0
 ) -> tuple[HandEyeCalibration, dict[str, Any]]:
-    """Reuse `<data>/calibration/hand_eye.json`, or calibrate now and store it.
+    """Reuse the stored calibration (`DataRoot.calibration`), or calibrate now and store it.
 
     Returns:
         The calibration and its record (with the error against simulator truth, a report
         figure only).
     """
-    path = calibration_path(data_root)
+    path = as_root(data_root).calibration
     if path.is_file() and not recalibrate:
         record = json.loads(path.read_text())
         return HandEyeCalibration.from_json(record), record
@@ -293,7 +408,7 @@ def _nonfinite(v: Any) -> bool:
 _SCAN_STAGE_NAMES = {Stage.S1: "S1", Stage.S2: "S2", Stage.DONE: "done"}
 
 
-def _move_to_start(rig: Any, rng: np.random.Generator, *, max_ticks: int = 80) -> None:
+def _move_to_start(rig: ScanRig, rng: np.random.Generator, *, max_ticks: int = 80) -> None:
     """A seeded start pose near home (runs differ in where the arm starts)."""
     T = rig.observe().T_base_probe.copy()
     T[:3, 3] += rng.uniform(-START_JITTER_M, START_JITTER_M, 3)
@@ -304,57 +419,39 @@ def _move_to_start(rig: Any, rng: np.random.Generator, *, max_ticks: int = 80) -
             break
 
 
+def _fraction(policy: ScanPolicy, report: TickReport) -> float:
+    """A rough share of the scan done: S1 by waypoint to one half, S2 by phase to the end."""
+    if report.stage is Stage.S2 and math.isfinite(report.phase):
+        return 0.5 + 0.5 * min(max(report.phase, 0.0), 1.0)
+    if report.stage is Stage.S1 and policy.path is not None and report.waypoint >= 0:
+        return 0.1 + 0.4 * min(report.waypoint / max(len(policy.path), 1), 1.0)
+    return 1.0 if report.stage is Stage.DONE else 0.05
+
+
 def run_scan(
-    data_root: Path,
+    root: DataRoot | str | Path,
+    config: ScanRunConfig | None = None,
     *,
-    model: str = "latest",
-    strategy: str = "A",
-    placement: str = "A",
-    breathing_mm: float = 0.0,
-    breathing_period_s: float = 4.0,
-    seed: int = 0,
-    record: bool = True,
-    recalibrate: bool = False,
-    seg_model: str | None = None,
-    segmenter_factory: Callable[[Any], Segment] | None = None,
-    config: ScanConfig | None = None,
-    on_tick: Callable[[Any, TickReport], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
-    keep_trace: bool = False,
-    rig: Any | None = None,
-    on_policy: Callable[[ScanPolicy], None] | None = None,
-    seg_threads: int = 1,
+    rig: ScanRig | None = None,
+    hooks: ScanHooks | None = None,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
 ) -> ScanReport:
-    """Run one full autonomous scan on a fresh `SimRig` and report it.
+    """Run one full autonomous scan and report it.
 
     Args:
-        data_root: the data folder (models/, calibration/, sessions/).
-        model: enBIP model id, folder or `latest`.
-        strategy: observation strategy A–D.
-        placement: phantom placement `A`, `B` or `x_m,y_m,yaw_deg`.
-        breathing_mm: respiratory motion amplitude; `breathing_period_s` its period.
-        seed: seeds every noise source: the rig (F/T, camera, speckle, IK), the start pose and
-            the enBIP ensemble.
-        record: record the scan as a session.
-        recalibrate: run the hand-eye calibration even if one is stored.
-        seg_model: segmentation model id/folder (default: the one the enBIP model was trained
-            with, else the newest).
-        segmenter_factory: builds the segmentation function from the rig, instead of loading
-            a stored model (tests use a stand-in; the commands never pass one).
-        config: scan parameters (default: the paper's, with `strategy`).
-        on_tick: called with each observation and its report (the studio's live view); it
-            may raise `ScanInterrupted` to end the scan at once (the recording is kept).
-        should_stop: polled every tick; True stops the scan (probe retracted, outcome
-            `stopped`), e.g. the studio's Stop button.
-        keep_trace: keep per-tick series in the report (for figures).
-        rig: an existing `SimRig` to scan with (the studio's; it is not closed, and its
-            placement, seed and breathing are used as they are); None builds a fresh one.
-        on_policy: called once with the policy before its first step (the studio reads the
-            planned S1 path and the enBIP prediction from it, read-only).
-        seg_threads: torch threads of the segmentation network (see `load_segmenter`).
+        root: the data folder (models/, calibration/, sessions/).
+        config: what to scan (default: `ScanRunConfig()`).
+        rig: an existing rig to scan with (the studio's; it is not closed, and its placement,
+            seed and breathing are used as they are); None builds a fresh `SimRig`.
+        hooks: live callbacks and stand-ins (see `ScanHooks`).
+        progress: `(fraction, message)` about once per second of scan time.
+        cancel: a set token stops the scan gracefully at its next tick (the probe retracts,
+            outcome `stopped`) and the report is returned, e.g. the studio's Stop button.
 
     Raises:
-        ScanSetupError: a missing model; PlacementError for a bad placement.
+        NotFound: a missing model.  ScanSetupError: a model that cannot be loaded, or no
+        calibration on a rig that cannot run one.
     """
     from server.sessions.recorder import CameraFrame, Recorder
     from server.sessions.schema import (
@@ -367,33 +464,31 @@ def run_scan(
     from server.sessions.schema import Outcome as SessionOutcome
     from sim.rig import SimRig
 
-    try:
-        strat = Strategy(str(strategy).upper())
-    except ValueError:
-        raise ScanSetupError(f"unknown strategy {strategy!r}: use A, B, C or D") from None
-    data_root = Path(data_root)
-    model_dir = resolve_enbip(data_root, model)
+    opts = config or ScanRunConfig()
+    hooks = hooks or ScanHooks()
+    data = as_root(root)
+    strat = Strategy(opts.strategy)
+    model_dir = data.enbip_model(opts.model)
     scan_model, meta = load_scan_model(model_dir)
     segment: Segment | None = None
     seg_id = "custom"
-    if segmenter_factory is None and seg_model == TRUTH_MASKS:
+    segmenter_factory = hooks.segmenter_factory
+    if segmenter_factory is None and opts.seg_model == TRUTH_MASKS:
         segmenter_factory = truth_masks
         seg_id = TRUTH_MASKS
     if segmenter_factory is None:
         segment, seg_id = load_segmenter(
-            data_root, seg_model or meta.get("seg_model"), threads=seg_threads
+            data, opts.seg_model or meta.get("seg_model"), threads=opts.seg_threads
         )
-    cfg = config or ScanConfig(strategy=strat, clear_view_position_m=CLEAR_VIEW_M)
-    if cfg.strategy is not strat:
-        cfg = replace(cfg, strategy=strat)
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    cfg = opts.scan_config()
+    rng = np.random.default_rng(np.random.SeedSequence([opts.seed, 7]))
     own_rig = rig is None
     if rig is None:
         rig = SimRig(
-            placement,
-            seed=seed,
-            breathing_amplitude_mm=breathing_mm,
-            breathing_period_s=breathing_period_s,
+            opts.placement,
+            seed=opts.seed,
+            breathing_amplitude_mm=opts.breathing_mm,
+            breathing_period_s=opts.breathing_period_s,
         )
     # Compile / load the enBIP step kernel now, so the scan's per-step times are honest.
     scan_model.enbip.start(rng=0).step(np.zeros(scan_model.enbip.n_dims))
@@ -402,17 +497,17 @@ def run_scan(
     assert segment is not None
     rec = None
     try:
-        cal, _ = load_or_calibrate(data_root, rig, recalibrate=recalibrate, seed=0)
+        cal, _ = load_or_calibrate(data, rig, recalibrate=opts.recalibrate, seed=0)
         cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
         _move_to_start(rig, rng)
         policy = ScanPolicy(rig, scan_model, segment, cal.T_base_camera, config=cfg, rng=rng)
-        if on_policy is not None:
-            on_policy(policy)
-        if record:
+        if hooks.on_policy is not None:
+            hooks.on_policy(policy)
+        if opts.record:
             frame = rig.rgbd()
             pl = rig.phantom.placement
             rec = Recorder.start(
-                data_root,
+                data.path,
                 kind=SessionKind.SCAN,
                 source=SessionSource.AUTONOMOUS,
                 operator="autonomous",
@@ -420,7 +515,7 @@ def run_scan(
                 placement=pl.name,
                 phantom=rig.phantom.params(),
                 model_ids=(model_dir.name, seg_id),
-                seed=seed,
+                seed=opts.seed,
                 mask_source=MaskSource.TRUTH if seg_id == TRUTH_MASKS else MaskSource.SEGMENTATION,
                 camera=CameraFrame(frame.rgb, frame.depth_m, frame.K, cal.T_base_camera),
                 drop_when_busy=False,
@@ -433,10 +528,10 @@ def run_scan(
         t_start = rig.observe().t_s
         wall0 = time.perf_counter()
         landmarks_sent = False
-        obs: Any = rig.observe()
+        obs = rig.observe()
         interrupted: ScanInterrupted | None = None
         while True:
-            if should_stop is not None and not policy.done and should_stop():
+            if cancel is not None and cancel.cancelled and not policy.done:
                 policy.request_stop()
             report = policy.step(obs)
             force = float(obs.wrench_filtered[2])
@@ -467,14 +562,17 @@ def run_scan(
                 else:
                     extra["liver_mask"] = None
                 rec.on_tick(obs, **extra)
-            if keep_trace:
+            if opts.keep_trace:
                 _trace_tick(trace, policy, obs, report)
-            if on_tick is not None:
+            if hooks.on_tick is not None:
                 try:
-                    on_tick(obs, report)
+                    hooks.on_tick(obs, report)
                 except ScanInterrupted as stop:
                     interrupted = stop
                     break
+            if progress is not None and report.tick % PROGRESS_EVERY_TICKS == 0:
+                note = f"{report.stage}: {report.message}" if report.message else str(report.stage)
+                progress(_fraction(policy, report), note)
             if policy.done:
                 break
             obs = rig.tick()
@@ -499,8 +597,8 @@ def run_scan(
             success=success,
             strategy=strat.value,
             placement=rig.phantom.placement.name,
-            seed=seed,
-            breathing_mm=breathing_mm,
+            seed=opts.seed,
+            breathing_mm=opts.breathing_mm,
             model=model_dir.name,
             seg_model=seg_id,
             plane=(plane_mm, plane_deg),
@@ -511,8 +609,10 @@ def run_scan(
             wall=wall,
             cal=(cal_mm, cal_deg),
             session=session,
-            trace=trace if keep_trace else None,
+            trace=trace if opts.keep_trace else None,
         )
+        if progress is not None:
+            progress(1.0, f"{outcome}: {message}")
         return replace(report_out, outcome=outcome, message=message)
     finally:
         if rec is not None:
@@ -521,7 +621,7 @@ def run_scan(
             rig.close()
 
 
-def _interrupted_result(policy: ScanPolicy, obs: Any) -> ScanResult:
+def _interrupted_result(policy: ScanPolicy, obs: RigObservation) -> ScanResult:
     """The scan as far as it got when `on_tick` interrupted it (the arm stopped where it was)."""
     im = policy.imitation
     return ScanResult(
@@ -538,13 +638,15 @@ def _interrupted_result(policy: ScanPolicy, obs: Any) -> ScanResult:
     )
 
 
-def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:
+def _plane_error(result: ScanResult, rig: ScanRig) -> tuple[float, float]:
     if result.T_base_probe_final is None:
         return math.nan, math.nan
     return pose_error(result.T_base_probe_final, rig.phantom.standard_plane_base())
 
 
-def _trace_tick(trace: ScanTrace, policy: ScanPolicy, obs: Any, report: TickReport) -> None:
+def _trace_tick(
+    trace: ScanTrace, policy: ScanPolicy, obs: RigObservation, report: TickReport
+) -> None:
     trace.t_s.append(float(obs.t_s))
     trace.stage.append(str(report.stage))
     trace.phase.append(report.phase)
@@ -629,18 +731,30 @@ def _report(
 
 
 __all__ = [
+    "CALIBRATION_FILE",
+    "ENBIP_FILE",
+    "ENBIP_META",
+    "ENBIP_PREFIX",
     "PLANE_TOL_DEG",
     "PLANE_TOL_MM",
+    "TRUTH_MASKS",
     "Outcome",
+    "ScanHooks",
     "ScanInterrupted",
+    "ScanObservation",
     "ScanReport",
+    "ScanRig",
+    "ScanRunConfig",
     "ScanSetupError",
     "ScanTrace",
+    "calibration_path",
+    "check_placement",
     "enbip_dirs",
     "load_or_calibrate",
     "load_scan_model",
     "load_segmenter",
-    "resolve_enbip",
+    "pose_error",
     "run_calibration",
     "run_scan",
+    "truth_masks",
 ]

@@ -5,18 +5,24 @@ up the midline from the navel, around the left-lobe standard plane where the dem
 several contact depths (forces) including partial coupling, over placements A, B and random
 ones, patient scales and breathing phases; plus frames caudal of the liver (no liver) and with
 the probe lifted off the skin (no coupling: a black frame). The frames go to
-`<data>/datasets/seg/<name>/` (see `learner.seg.data`).
+`<data>/datasets/seg/<name>/` (see `learner.seg.data`), written aside and moved in place when
+complete, so a cancelled or failed build leaves the previous dataset (or none) as it was.
 """
 
 from __future__ import annotations
 
 import math
-import sys
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from learner.seg.data import SegDatasetWriter
+from learner.seg.data import DATASET_JSON, SegDatasetWriter
+from server.dataroot import DataRoot
+from server.errors import BadArgument, Conflict
+from server.pipelines.progress import CancelToken, Progress, check
 from sim.anatomy import STANDARD_PLANE_TILT_DEG, STANDARD_PLANE_X_M, STANDARD_PLANE_Y_M
 from sim.phantom import Phantom
 from sim.ultrasound import UltrasoundSim
@@ -86,16 +92,24 @@ def sample_pose(ph: Phantom, rng: np.random.Generator) -> tuple[np.ndarray, str]
 
 
 def generate(
-    writer: SegDatasetWriter, *, frames: int, seed: int, show_progress: bool = True
+    writer: SegDatasetWriter,
+    *,
+    frames: int,
+    seed: int,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
 ) -> dict[str, int]:
-    """Simulate `frames` frames into `writer`; returns the count of each frame kind."""
+    """Simulate `frames` frames into `writer`; returns the count of each frame kind.
+
+    `progress` and `cancel` are called once per frame.
+    """
     rng = np.random.default_rng(seed)
     counts: dict[str, int] = {}
     ph: Phantom | None = None
     sim: UltrasoundSim | None = None
     placement = ""
-    bar = tqdm(total=frames, desc="seg-dataset", file=sys.stderr, disable=not show_progress)
     for i in range(frames):
+        check(cancel)
         if i % FRAMES_PER_PHANTOM == 0 or sim is None or ph is None:
             ph, placement = _phantom(rng)
             sim = UltrasoundSim(ph, seed=int(rng.integers(2**31)))
@@ -112,6 +126,97 @@ def generate(
             has_liver=bool(f.liver_mask.any()),
         )
         counts[kind] = counts.get(kind, 0) + 1
-        bar.update()
-    bar.close()
+        if progress is not None:
+            progress((i + 1) / frames, f"frame {i + 1}/{frames}: {kind}")
     return counts
+
+
+@dataclass(frozen=True)
+class SegDatasetConfig:
+    """What `build_seg_dataset` writes, validated once on construction.
+
+    Attributes:
+        frames: number of frames.
+        seed: seed of poses, phantoms and speckle.
+        name: dataset name under `<data>/datasets/seg/` (or a folder).
+        overwrite: replace a dataset already there.
+
+    Raises:
+        BadArgument: a setting out of range, naming it in words.
+    """
+
+    frames: int = 800
+    seed: int = 0
+    name: str = "default"
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise BadArgument(f"frames must be at least 1, got {self.frames}")
+        if not self.name.strip():
+            raise BadArgument("dataset name must not be empty")
+
+
+@dataclass(frozen=True)
+class SegDatasetReport:
+    path: Path
+    frames: int
+    counts: dict[str, int]
+    wall_s: float
+
+
+def build_seg_dataset(
+    root: DataRoot | str | Path,
+    config: SegDatasetConfig,
+    *,
+    progress: Progress | None = None,
+    cancel: CancelToken | None = None,
+) -> SegDatasetReport:
+    """Simulate a segmentation dataset into `<data>/datasets/seg/<name>/`.
+
+    The frames are written to `<name>.part/` and moved in place once complete.
+
+    Raises:
+        Conflict: the folder already holds a dataset and `overwrite` is off.
+        Cancelled: `cancel` was set (nothing is left behind).
+    """
+    data = root if isinstance(root, DataRoot) else DataRoot(root)
+    target = data.seg_dataset(config.name)
+    if (target / DATASET_JSON).exists() and not config.overwrite:
+        raise Conflict(
+            f"{target} already holds a dataset: choose another name, or overwrite to replace it"
+        )
+    part = target.with_name(target.name + ".part")
+    shutil.rmtree(part, ignore_errors=True)
+    t0 = time.perf_counter()
+    try:
+        writer = SegDatasetWriter(
+            part,
+            meta={
+                "source": "sim.ultrasound",
+                "seed": config.seed,
+                "frames": config.frames,
+                "frames_per_phantom": FRAMES_PER_PHANTOM,
+                "kinds": KINDS,
+            },
+        )
+        counts = generate(
+            writer, frames=config.frames, seed=config.seed, progress=progress, cancel=cancel
+        )
+        writer.close()
+        _move_in(part, target)
+    finally:
+        shutil.rmtree(part, ignore_errors=True)
+    return SegDatasetReport(target, config.frames, counts, time.perf_counter() - t0)
+
+
+def _move_in(part: Path, target: Path) -> None:
+    """Replace the dataset files of `target` by those of `part`; `dataset.json` goes last, so a
+    reader sees the old dataset, none, or the whole new one. Other files in `target` stay."""
+    target.mkdir(parents=True, exist_ok=True)
+    (target / DATASET_JSON).unlink(missing_ok=True)
+    for old in target.glob("shard-*.npz"):
+        old.unlink()
+    for shard in sorted(part.glob("shard-*.npz")):
+        shard.replace(target / shard.name)
+    (part / DATASET_JSON).replace(target / DATASET_JSON)

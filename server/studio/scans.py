@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from server.dataroot import DataRoot
+from server.pipelines.progress import CancelToken
 from server.studio.errors import BadRequest, Conflict, NotFound, Unavailable
 from server.studio.ids import check_id
 from server.studio.plan import ScanPlan, read_plan
@@ -135,7 +137,7 @@ class ScanManager:
         self.last: dict[str, Any] = {}
         self.plan = ScanPlan()  # replaced whole (sim thread), read by the UI thread
         self.policy: Any = None  # the running scan's policy (read it on the sim thread only)
-        self._stop_requested = False
+        self._cancel = CancelToken()
         self._estop = False
         self._lock = threading.Lock()
         self._on_end: list[Callable[[dict[str, Any]], None]] = []
@@ -165,8 +167,16 @@ class ScanManager:
         with self._lock:
             if self.running:
                 raise Conflict("a scan is already running: stop it first")
+            config = scan_runner.ScanRunConfig(
+                model=opts.model or "latest",
+                strategy=opts.strategy,
+                placement=opts.placement,
+                breathing_mm=opts.breathing_mm,
+                seed=opts.seed,
+                seg_model=opts.seg_model or None,
+            )
             try:  # fail now, in plain words, rather than at the end of a background run
-                scan_runner.resolve_enbip(self.data_root, opts.model or "latest")
+                DataRoot(self.data_root).enbip_model(config.model)
             except ServerError as exc:
                 raise Unavailable(str(exc)) from None
             scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
@@ -184,7 +194,7 @@ class ScanManager:
             self.last = {}
             self.plan = ScanPlan(version=self.plan.version + 1)
             self.policy = None
-            self._stop_requested = False
+            self._cancel = CancelToken()
             self._estop = False
             self.current = record
 
@@ -227,16 +237,10 @@ class ScanManager:
 
                 return scan_runner.run_scan(
                     self.data_root,
-                    model=opts.model or "latest",
-                    strategy=opts.strategy,
-                    placement=opts.placement,
-                    breathing_mm=opts.breathing_mm,
-                    seed=opts.seed,
+                    config,
                     rig=rig,
-                    on_tick=on_tick,
-                    should_stop=lambda: self._stop_requested,
-                    seg_model=opts.seg_model or None,
-                    on_policy=on_policy,
+                    hooks=scan_runner.ScanHooks(on_tick=on_tick, on_policy=on_policy),
+                    cancel=self._cancel,
                 )
 
             future = self.loop.run_exclusive("scan", scan)
@@ -256,7 +260,7 @@ class ScanManager:
         """Ask the running scan to stop (it retracts, then ends with outcome `stopped`)."""
         if not self.running:
             raise Conflict("no scan is running")
-        self._stop_requested = True
+        self._cancel.cancel()
         return self.status()
 
     def emergency_stop(self) -> None:

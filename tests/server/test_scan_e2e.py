@@ -11,8 +11,8 @@ from _scan_setup import record_fast_demos
 
 from learner.scan import ScanConfig
 from server.cli import main
-from server.pipelines.evaluate_scan import evaluate, repeatability
-from server.pipelines.scan_runner import CLEAR_VIEW_M, load_or_calibrate, run_scan
+from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans, repeatability
+from server.pipelines.scan_runner import CLEAR_VIEW_M, ScanRunConfig, load_or_calibrate, run_scan
 from server.sessions.library import load_session
 from server.sessions.schema import MaskSource
 from sim.rig import SimRig
@@ -56,7 +56,7 @@ def test_calibration_is_accurate_stored_and_reused(data) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("placement", ["A", "B"])
 def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
-    report = run_scan(data, placement=placement, seed=1, seg_model="truth")
+    report = run_scan(data, ScanRunConfig(placement=placement, seed=1, seg_model="truth"))
     out = report.to_json()
     assert REPORT_KEYS <= set(out)
     assert report.success, out
@@ -74,12 +74,14 @@ def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
 @pytest.mark.slow
 def test_markers_out_of_view_and_an_unreachable_target_end_retracted(data) -> None:
     # The phantom pushed to the foot of the bed: the nipple markers leave the camera's view.
-    report = run_scan(data, placement="0.06,0.40,0", seed=2, seg_model="truth", record=False)
+    report = run_scan(
+        data, ScanRunConfig(placement="0.06,0.40,0", seed=2, seg_model="truth", record=False)
+    )
     assert report.outcome == "markers_not_found" and "left_nipple" in report.message
     assert report.retracted and not report.success
     # A target beyond the arm's reach: the rig refuses it, the policy stops.
     cfg = ScanConfig(clear_view_position_m=(0.0, 0.3, 0.9))
-    report = run_scan(data, seed=2, seg_model="truth", config=cfg, record=False)
+    report = run_scan(data, ScanRunConfig(seed=2, seg_model="truth", policy=cfg, record=False))
     assert report.outcome == "ik_failure" and "reach" in report.message
     assert report.retracted
 
@@ -88,7 +90,7 @@ def test_markers_out_of_view_and_an_unreachable_target_end_retracted(data) -> No
 def test_pressing_too_hard_is_a_protective_stop_that_retracts(data) -> None:
     # An admittance target above the 25 N ceiling: the probe presses until the policy stops it.
     cfg = ScanConfig(force_n=30.0, clear_view_position_m=CLEAR_VIEW_M)
-    report = run_scan(data, seed=3, seg_model="truth", config=cfg, record=False)
+    report = run_scan(data, ScanRunConfig(seed=3, seg_model="truth", policy=cfg, record=False))
     assert report.outcome == "protective_stop_force"
     assert report.retracted and 25.0 < report.force_max_n < 32.0
 
@@ -100,10 +102,12 @@ def test_scan_command_without_a_model_says_how_to_get_one(tmp_path, capsys) -> N
 
 @pytest.mark.slow
 def test_evaluate_scan_smoke_writes_table_and_figures(data, tmp_path) -> None:
-    report = evaluate(
-        data, strategies=["A"], runs=2, out=tmp_path, fig11=False,
-        seg_model="truth",
-    )  # fmt: skip
+    config = EvaluateScanConfig(
+        strategies=("A",), runs=2, out=tmp_path, fig11=False, seg_model="truth"
+    )
+    seen: list[float] = []
+    report = evaluate_scans(data, config, progress=lambda f, m: seen.append(f))
+    assert seen == [0.5, 1.0]
     row = report["table3"]["A"]
     assert row["runs"] == 2
     for name in (

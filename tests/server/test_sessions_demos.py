@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -120,12 +121,51 @@ def test_generate_keeps_going_when_one_demo_fails(
         return record(Path(data_root), samples(10, seed=seed % 1000, frames=False), seed=seed)
 
     monkeypatch.setattr(demos, "record_scripted_demo", fake)
-    seen: list[str] = []
-    report = demos.generate_demos(tmp_path, count=3, seed=7, on_done=seen.append)
-    assert calls == [demo_seed(7, i) for i in range(3)] and len(seen) == 3
+    seen: list[tuple[float, str]] = []
+    report = demos.generate_demos(
+        tmp_path, demos.DemosConfig(count=3, seed=7), progress=lambda f, m: seen.append((f, m))
+    )
+    assert calls == [demo_seed(7, i) for i in range(3)]
+    assert [f for f, _ in seen] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert "failed" in seen[1][1] and "probe target" in seen[1][1]
     assert len(report.paths) == 2 and report.recorded_s == pytest.approx(1.0)
     assert report.failed == (
         f"demo seed {calls[1]}: RuntimeError: probe target outside the workspace",
     )
-    with pytest.raises(InvalidArgument, match="at least 1"):
-        demos.generate_demos(tmp_path, count=0)
+
+
+def test_generate_stops_between_demos_when_cancelled(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from server.errors import Cancelled
+    from server.pipelines import demos
+    from server.pipelines.progress import CancelToken
+
+    token = CancelToken()
+    calls: list[int] = []
+
+    def fake(data_root: Path, *, seed: int, **_: object) -> object:
+        calls.append(seed)
+        token.cancel()  # the operator presses Cancel while the first demo records
+        return record(Path(data_root), samples(10, seed=seed % 1000, frames=False), seed=seed)
+
+    monkeypatch.setattr(demos, "record_scripted_demo", fake)
+    with pytest.raises(Cancelled):
+        demos.generate_demos(tmp_path, demos.DemosConfig(count=3), cancel=token)
+    assert len(calls) == 1 and len(list((tmp_path / "sessions").glob("*.mcap"))) == 1
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"count": 0}, "count must be at least 1"),
+        ({"jobs": 0}, "jobs must be at least 1"),
+        ({"placement": "nowhere"}, "unknown phantom placement 'nowhere'"),
+        ({"breathing_amplitude_mm": -1.0}, "breathing amplitude"),
+    ],
+)
+def test_demos_config_names_its_bad_setting(options: dict[str, Any], match: str) -> None:
+    from server.pipelines.demos import DemosConfig
+
+    with pytest.raises(InvalidArgument, match=match):
+        DemosConfig(**options)

@@ -204,16 +204,16 @@ def test_fan_geometry_matches_the_ultrasound_scan_conversion() -> None:
 
 
 def _scripted_run_scan(
-    data_root: Any, *, rig: Any, on_tick: Any, should_stop: Any, **options: Any
+    data_root: Any, config: Any, *, rig: Any, hooks: Any, cancel: Any, **options: Any
 ) -> dict[str, Any]:
     """Stands in for `run_scan` (which needs trained models): S1 then S2 on the studio's rig."""
     from types import SimpleNamespace
 
     obs = rig.observe()
     for k in range(10_000):
-        if should_stop():
+        if cancel.cancelled:
             return {"outcome": "stopped", "message": "operator"}
-        on_tick(
+        hooks.on_tick(
             obs,
             SimpleNamespace(
                 stage="s1" if k < 10 else "s2",
@@ -244,6 +244,7 @@ def test_scan_life_cycle_stop_and_emergency_stop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import server.pipelines.scan_runner as scan_runner
+    from server.dataroot import DataRoot
     from server.studio import ScanOptions, Unavailable
 
     s = Studio(StudioConfig(data_root=tmp_path, rig="fake"))
@@ -252,7 +253,7 @@ def test_scan_life_cycle_stop_and_emergency_stop(
         with pytest.raises(Unavailable, match="no enBIP model"):
             s.start_scan(None, ScanOptions())
         monkeypatch.setattr(scan_runner, "run_scan", _scripted_run_scan)
-        monkeypatch.setattr(scan_runner, "resolve_enbip", lambda *a, **k: "model")
+        monkeypatch.setattr(DataRoot, "enbip_model", lambda *a, **k: Path("model"))
         first = s.start_scan(None, ScanOptions(strategy="b"))
         assert first["options"]["strategy"] == "B"
         deadline = time.time() + 10

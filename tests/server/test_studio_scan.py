@@ -14,7 +14,8 @@ import pytest
 from _scan_setup import record_fast_demos
 
 from server.cli import main
-from server.pipelines.scan_runner import load_or_calibrate, load_scan_model, resolve_enbip
+from server.dataroot import DataRoot
+from server.pipelines.scan_runner import load_or_calibrate, load_scan_model
 from server.studio import ScanOptions, StudioConfig
 from server.studio.plan import member_predictions
 from sim.rig import SimRig
@@ -63,7 +64,7 @@ def _finish(studio: Any, scan_id: str) -> dict[str, Any]:
 
 def test_member_predictions_average_to_the_mean_prediction(data: Path) -> None:
     # Ψ(φ)ᵀ w is linear in w: the members' mean is the mean-weight prediction of Eq. (13).
-    model, _ = load_scan_model(resolve_enbip(data))
+    model, _ = load_scan_model(DataRoot(data).enbip_model())
     run = model.enbip.start(rng=np.random.default_rng(0))
     for _ in range(5):
         run.step(np.asarray(run.predict(run.phase)) + 0.01)

@@ -23,7 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ticks", type=int, default=200, help="S2 ticks to time (default 200)")
     parser.add_argument("--model", default="latest", help="enBIP model (default: latest)")
     parser.add_argument("--seg-model", default=None, help="segmentation model (default: latest)")
-    parser.add_argument("--strategy", default="A", help="observation strategy (default A)")
+    parser.add_argument(
+        "--strategy",
+        default="A",
+        choices=["A", "B", "C", "D"],
+        type=str.upper,
+        help="observation strategy (default A)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--seg-threads",
@@ -43,13 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from learner.scan import ScanConfig, ScanPolicy, Stage, Strategy
-    from server.errors import ServerError
+    from server.dataroot import DataRoot
     from server.pipelines.scan_runner import (
         CLEAR_VIEW_M,
         load_or_calibrate,
         load_scan_model,
         load_segmenter,
-        resolve_enbip,
     )
     from sim.rig import SimRig
 
@@ -57,14 +62,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise InvalidArgument(f"--ticks must be at least 10, got {args.ticks}")
     if args.seg_threads < 1:
         raise InvalidArgument(f"--seg-threads must be at least 1, got {args.seg_threads}")
-    try:
-        folder = resolve_enbip(args.data, args.model)
-        model, meta = load_scan_model(folder)
-        segment, seg_id = load_segmenter(
-            args.data, args.seg_model or meta.get("seg_model"), threads=args.seg_threads
-        )
-    except ServerError as exc:
-        raise InvalidArgument(str(exc)) from None
+    root = DataRoot(args.data)
+    folder = root.enbip_model(args.model)
+    model, meta = load_scan_model(folder)
+    segment, seg_id = load_segmenter(
+        root, args.seg_model or meta.get("seg_model"), threads=args.seg_threads
+    )
     timings: dict[str, list[float]] = {k: [] for k in ("tick", "rig", "seg", "policy")}
 
     def timed_segment(frame: np.ndarray) -> np.ndarray:
@@ -75,14 +78,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     # Slow S2 down so that it lasts for the measured ticks (the guard still moves it on).
     cfg = ScanConfig(
-        strategy=Strategy(args.strategy.upper()),
+        strategy=Strategy(args.strategy),
         clear_view_position_m=CLEAR_VIEW_M,
         s2_max_ticks=args.ticks + 50,
         e_c=args.e_c,
     )
     model.enbip.start(rng=0).step(np.zeros(model.enbip.n_dims))  # compile the step kernel
     with SimRig("A", seed=args.seed) as rig:
-        cal, _ = load_or_calibrate(args.data, rig)
+        cal, _ = load_or_calibrate(root, rig)
         policy = ScanPolicy(
             rig, model, timed_segment, cal.T_base_camera, config=cfg,
             rng=np.random.default_rng(args.seed),

@@ -140,9 +140,9 @@ def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     out |= timing_summary(salvage_s, "salvage")
 
     if args.demos > 0:
-        from server.pipelines.demos import generate_demos
+        from server.pipelines.demos import DemosConfig, generate_demos
 
-        rep = generate_demos(root / "demos", count=args.demos, placement="A", seed=0)
+        rep = generate_demos(root / "demos", DemosConfig(count=args.demos, placement="A", seed=0))
         out["demos"] = args.demos
         out["demos_recorded_s"] = round(rep.recorded_s, 2)
         out["demos_wall_s"] = round(rep.wall_s, 2)

@@ -1,0 +1,112 @@
+"""`liverscan evaluate seg`: k-fold cross-validation of both segmentation networks, Table 2
+(see `server.pipelines.evaluate_seg`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from server.cli.hints import flag_hints
+from server.pipelines.evaluate_seg import EvaluateSegConfig, evaluate_segmentation
+
+FLAGS = {
+    "unknown network": "--archs",
+    "models": "--models",
+    "frames": "--frames",
+    "folds": "--folds",
+    "latency runs": "--latency-runs",
+    "epochs": "--epochs",
+    "batch size": "--batch-size",
+    "threads": "--threads",
+    "unet base": "--unet-base",
+    "learning rate": "--lr",
+    "patience": "--patience",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--folds", type=int, default=10, help="cross-validation folds (default 10)")
+    p.add_argument(
+        "--archs",
+        default="uvmunet,unet",
+        help="comma-separated networks to evaluate (default uvmunet,unet)",
+    )
+    p.add_argument(
+        "--latency-runs",
+        type=int,
+        default=100,
+        help="batch-size-1 calls timed per network (default 100)",
+    )
+    p.add_argument(
+        "--models",
+        metavar="ID[,ID]",
+        default=None,
+        help="evaluate these trained models (names under <data>/models/ or folders, one per "
+        "network) instead of training: every frame of --dataset is a test frame, in --folds "
+        "parts for the mean ± std; use a dataset the models were not trained on (e.g. "
+        "`liverscan seg-dataset --seed 11 --name heldout`)",
+    )
+    add_training_arguments(p)
+
+
+def add_training_arguments(p: argparse.ArgumentParser) -> None:
+    """The per-fold training options (the same flags, defaults and help as `train seg`)."""
+    p.add_argument(
+        "--dataset",
+        default="default",
+        help="dataset name under <data>/datasets/seg/ or a folder (default: default)",
+    )
+    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--epochs", type=int, default=15, help="most epochs (default 15)")
+    p.add_argument("--batch-size", type=int, default=8, help="frames per step (default 8)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=2e-3,
+        help="AdamW learning rate (default 2e-3: twice [16]'s, for a budget of tens of epochs)",
+    )
+    p.add_argument(
+        "--patience",
+        type=int,
+        default=4,
+        help="early stop after this many epochs without a better val Dice (default 4)",
+    )
+    p.add_argument(
+        "--unet-base", type=int, default=16, help="UNet channels of the first level (default 16)"
+    )
+    p.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, split, shuffling")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+
+
+def config_from_args(args: argparse.Namespace) -> EvaluateSegConfig:
+    """The evaluation's config from the parsed options (flag hints on a bad value)."""
+    with flag_hints(FLAGS):
+        return EvaluateSegConfig(
+            dataset=args.dataset,
+            frames=args.frames,
+            folds=args.folds,
+            archs=tuple(args.archs.split(",")),
+            models=tuple(args.models.split(",")) if args.models is not None else None,
+            latency_runs=args.latency_runs,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            patience=args.patience,
+            unet_base=args.unet_base,
+            augment=not args.no_augment,
+            seed=args.seed,
+            threads=args.threads,
+            command="liverscan " + " ".join(sys.argv[1:]) if sys.argv else "",
+        )
+
+
+def _print(fraction: float, message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    config = config_from_args(args)
+    with flag_hints(FLAGS):
+        return evaluate_segmentation(args.data, config, progress=_print)
