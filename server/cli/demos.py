@@ -10,7 +10,7 @@ from typing import Any
 
 from server.cli.common import TqdmProgress
 from server.cli.hints import flag_hints
-from server.errors import InvalidArgument, ServerError
+from server.errors import ServerError
 from server.sessions.library import SessionLibrary, check_session
 from server.sessions.schema import Outcome
 
@@ -177,10 +177,7 @@ def _each(args: argparse.Namespace, op: str) -> int:
     lib = SessionLibrary(args.data, salvage=False)
     done = []
     for sid in args.ids:
-        try:
-            path = lib.delete(sid) if op == "delete" else lib.restore(sid)
-        except ServerError as exc:
-            raise InvalidArgument(str(exc)) from None
+        path = lib.delete(sid) if op == "delete" else lib.restore(sid)
         done.append({"id": sid, "path": str(path)})
         if not args.json:
             print(f"{'trashed' if op == 'delete' else 'restored'} {sid} -> {path}")
@@ -199,11 +196,8 @@ def _restore(args: argparse.Namespace) -> int:
 
 def _trim(args: argparse.Namespace) -> int:
     lib = SessionLibrary(args.data, salvage=False)
-    try:
-        before = lib.load(args.id).info
-        entry = lib.trim(args.id, start_s=args.start, end_s=args.end)
-    except ServerError as exc:
-        raise InvalidArgument(str(exc)) from None
+    before = lib.load(args.id).info
+    entry = lib.trim(args.id, start_s=args.start, end_s=args.end)
     _print(
         args,
         entry.to_json(),
@@ -215,9 +209,6 @@ def _trim(args: argparse.Namespace) -> int:
 
 def _label(args: argparse.Namespace) -> int:
     lib = SessionLibrary(args.data, salvage=False)
-    try:
-        entry = lib.label(args.id, args.outcome, notes=args.notes)
-    except ServerError as exc:
-        raise InvalidArgument(str(exc)) from None
+    entry = lib.label(args.id, args.outcome, notes=args.notes)
     _print(args, entry.to_json(), f"labelled {entry.id} {entry.info.outcome}")
     return 0

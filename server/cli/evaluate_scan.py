@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from server.cli.hints import flag_hints
-from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans, short_report
 
 FLAGS = {
     "runs": "--runs",
@@ -43,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans, short_report
+
     with flag_hints(FLAGS):
         config = EvaluateScanConfig(
             strategies=tuple(args.strategies.split(",")),

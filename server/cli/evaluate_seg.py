@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from server.cli.hints import flag_hints
-from server.pipelines.evaluate_seg import EvaluateSegConfig, evaluate_segmentation
+
+if TYPE_CHECKING:  # torch loads on first use, not with every `liverscan` command
+    from server.pipelines.evaluate_seg import EvaluateSegConfig
 
 FLAGS = {
     "unknown network": "--archs",
@@ -82,6 +84,8 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> EvaluateSegConfig:
     """The evaluation's config from the parsed options (flag hints on a bad value)."""
+    from server.pipelines.evaluate_seg import EvaluateSegConfig
+
     with flag_hints(FLAGS):
         return EvaluateSegConfig(
             dataset=args.dataset,
@@ -107,6 +111,8 @@ def _print(fraction: float, message: str) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    from server.pipelines.evaluate_seg import evaluate_segmentation
+
     config = config_from_args(args)
     with flag_hints(FLAGS):
         return evaluate_segmentation(args.data, config, progress=_print)

@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from server.errors import InvalidArgument
+from server.dataroot import DataRoot
 
 HELP = "write PNG frames of the simulated ultrasound (standard plane, no contact, rib shadow, demo)"
 
@@ -40,16 +40,12 @@ def _outlined(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from sim.errors import SimError
     from sim.phantom import Phantom
     from sim.sonographer import scripted_demo
     from sim.ultrasound import UltrasoundSim
 
-    out: Path = args.out or args.data / "reports" / "us-snapshot"
-    try:
-        phantom = Phantom(args.placement)
-    except SimError as exc:
-        raise InvalidArgument(str(exc)) from None
+    out: Path = args.out or DataRoot(args.data).report("us-snapshot")
+    phantom = Phantom(args.placement)  # a bad placement: PlacementError, shown by `liverscan`
     out.mkdir(parents=True, exist_ok=True)
     us = UltrasoundSim(phantom, seed=args.seed)
     sagittal = phantom.longitudinal_orientation_base(0.0)

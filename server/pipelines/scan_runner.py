@@ -167,8 +167,8 @@ class ScanRunConfig:
                 f"breathing period must be a positive number of seconds, got "
                 f"{self.breathing_period_s}"
             )
-        if not 0 <= self.seed < 2**32:
-            raise BadArgument(f"seed must lie in [0, 2^32), got {self.seed}")
+        if not 0 <= self.seed < 2**31:
+            raise BadArgument(f"seed must lie in [0, 2^31), got {self.seed}")
         if self.seg_threads < 1:
             raise BadArgument(f"segmentation threads must be at least 1, got {self.seg_threads}")
 

@@ -20,20 +20,22 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from server.dataroot import DataRoot
 from server.pipelines.progress import CancelToken
-from server.studio.errors import BadRequest, Conflict, NotFound, Unavailable
+from server.studio.errors import Conflict, NotFound, Unavailable
 from server.studio.ids import check_id
 from server.studio.plan import ScanPlan, read_plan
 from server.studio.simloop import ExclusiveAborted, SimLoop
 
+if TYPE_CHECKING:
+    from server.pipelines.scan_runner import ScanRunConfig
+
 log = logging.getLogger(__name__)
 
-STRATEGIES = ("A", "B", "C", "D")
 HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
 ESTOP_MESSAGE = "emergency stop: the arm stopped where it was"
 SHUTDOWN = ("interrupted", "the studio shut down during the scan")
@@ -65,30 +67,39 @@ class ScanOptions:
     seg_model: str = ""
 
     def validated(self) -> ScanOptions:
-        """Self, or raise BadRequest naming the bad option."""
+        """Self with the strategy upper-cased, or raise BadRequest naming the bad option (the
+        scan's own checks: `pipelines.scan_runner.ScanRunConfig`)."""
         if self.model:
             check_id(self.model, what="model id")
         if self.seg_model and self.seg_model != TRUTH_MASKS:
             check_id(self.seg_model, what="segmentation model id")
-        if self.strategy.upper() not in STRATEGIES:
-            raise BadRequest(f"strategy must be one of {', '.join(STRATEGIES)}")
-        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
-            raise BadRequest("breathing_mm must lie in [0, 30]")
-        if not (0 <= self.seed < 2**31):
-            raise BadRequest("seed must lie in [0, 2^31)")
-        from sim.phantom import parse_placement
-
-        try:
-            parse_placement(self.placement)
-        except ValueError as exc:
-            raise BadRequest(str(exc)) from None
+        config = self.run_config()
         return ScanOptions(
             model=self.model,
             placement=self.placement,
-            strategy=self.strategy.upper(),
+            strategy=config.strategy,
             breathing_mm=float(self.breathing_mm),
             seed=int(self.seed),
             seg_model=self.seg_model,
+        )
+
+    def run_config(self) -> ScanRunConfig:
+        """These options as the scan runner's configuration.
+
+        Raises:
+            BadRequest: a bad option, named in words.
+        """
+        # imported here: the scan runner loads numba and OpenCV, which the studio's other
+        # modes never need
+        from server.pipelines.scan_runner import ScanRunConfig
+
+        return ScanRunConfig(
+            model=self.model or "latest",
+            strategy=self.strategy,
+            placement=self.placement,
+            breathing_mm=self.breathing_mm,
+            seed=self.seed,
+            seg_model=self.seg_model or None,
         )
 
 
@@ -129,8 +140,8 @@ class ScanManager:
 
     def __init__(self, loop: SimLoop, data_root: Path) -> None:
         self.loop = loop
-        self.folder = Path(data_root) / "scans"
         self.data_root = Path(data_root)
+        self.folder = DataRoot(data_root).scans
         self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_TICKS)
         self.trail: deque[tuple[str, np.ndarray]] = deque(maxlen=4000)  # (stage, (3,) command)
         self.current: dict[str, Any] | None = None
@@ -158,26 +169,15 @@ class ScanManager:
             Conflict: a scan is running.  BadRequest: bad options.  Unavailable: no model yet.
         """
         opts = options.validated()
-        try:
-            from server.pipelines import scan_runner
-        except ImportError as exc:
-            raise Unavailable(f"autonomous scans are not available: {exc}") from None
-        from server.errors import ServerError
+        from server.pipelines import scan_runner
 
         with self._lock:
             if self.running:
                 raise Conflict("a scan is already running: stop it first")
-            config = scan_runner.ScanRunConfig(
-                model=opts.model or "latest",
-                strategy=opts.strategy,
-                placement=opts.placement,
-                breathing_mm=opts.breathing_mm,
-                seed=opts.seed,
-                seg_model=opts.seg_model or None,
-            )
+            config = opts.run_config()
             try:  # fail now, in plain words, rather than at the end of a background run
                 DataRoot(self.data_root).enbip_model(config.model)
-            except ServerError as exc:
+            except NotFound as exc:
                 raise Unavailable(str(exc)) from None
             scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
             record: dict[str, Any] = {

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from server.cli import main
-from server.errors import BadArgument, Cancelled, Unavailable
+from server.errors import BadArgument, Cancelled, Conflict, Unavailable
 from server.pipelines.evaluate_scan import EvaluateScanConfig
 from server.pipelines.evaluate_seg import EvaluateSegConfig
 from server.pipelines.scan_runner import ScanInterrupted, ScanRunConfig, ScanSetupError
@@ -144,3 +144,43 @@ def test_the_command_shows_no_traceback(tmp_path: Path) -> None:
         # pybullet prints its build date on import (any `sim` import does it); the rest is ours
         lines = [ln for ln in done.stderr.splitlines() if not ln.startswith("pybullet build")]
         assert len(lines) == 1 and lines[0].startswith(f"liverscan {argv[0]}: error: "), lines
+
+
+def test_seg_dataset_reports_progress_and_is_written_whole(tmp_path: Path) -> None:
+    from learner.seg.data import load_dataset
+    from server.pipelines.seg_dataset import build_seg_dataset
+
+    seen: list[float] = []
+    report = build_seg_dataset(
+        tmp_path, SegDatasetConfig(frames=3, seed=2), progress=lambda f, m: seen.append(f)
+    )
+    assert seen == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert report.path == tmp_path / "datasets" / "seg" / "default"
+    assert len(load_dataset(report.path)) == 3 and sum(report.counts.values()) == 3
+    assert sorted(p.name for p in report.path.parent.iterdir()) == ["default"]  # no .part left
+    with pytest.raises(Conflict, match="already holds a dataset"):
+        build_seg_dataset(tmp_path, SegDatasetConfig(frames=2))
+
+
+def test_a_cancelled_seg_dataset_leaves_the_old_one(tmp_path: Path) -> None:
+    from learner.seg.data import load_dataset
+    from server.pipelines.progress import CancelToken
+    from server.pipelines.seg_dataset import build_seg_dataset
+
+    first = build_seg_dataset(tmp_path, SegDatasetConfig(frames=2, seed=1)).path
+    token = CancelToken()
+
+    def stop_after_one(fraction: float, message: str) -> None:
+        token.cancel()
+
+    with pytest.raises(Cancelled):
+        build_seg_dataset(
+            tmp_path,
+            SegDatasetConfig(frames=4, overwrite=True),
+            progress=stop_after_one,
+            cancel=token,
+        )
+    assert len(load_dataset(first)) == 2  # the previous dataset, untouched
+    assert sorted(p.name for p in first.parent.iterdir()) == ["default"]
+    replaced = build_seg_dataset(tmp_path, SegDatasetConfig(frames=3, overwrite=True)).path
+    assert len(load_dataset(replaced)) == 3

@@ -12,6 +12,7 @@ from _scan_setup import record_fast_demos
 from learner.scan import ScanConfig
 from server.cli import main
 from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans, repeatability
+from server.pipelines.progress import CancelToken
 from server.pipelines.scan_runner import CLEAR_VIEW_M, ScanRunConfig, load_or_calibrate, run_scan
 from server.sessions.library import load_session
 from server.sessions.schema import MaskSource
@@ -93,6 +94,23 @@ def test_pressing_too_hard_is_a_protective_stop_that_retracts(data) -> None:
     report = run_scan(data, ScanRunConfig(seed=3, seg_model="truth", policy=cfg, record=False))
     assert report.outcome == "protective_stop_force"
     assert report.retracted and 25.0 < report.force_max_n < 32.0
+
+
+@pytest.mark.slow
+def test_a_cancelled_scan_retracts_and_reports_stopped(data) -> None:
+    token = CancelToken()
+    seen: list[float] = []
+
+    def progress(fraction: float, message: str) -> None:
+        seen.append(fraction)
+        if fraction >= 0.1:  # S1 has begun: the probe is on the skin
+            token.cancel()
+
+    config = ScanRunConfig(seed=4, seg_model="truth", record=False)
+    report = run_scan(data, config, progress=progress, cancel=token)
+    assert report.outcome == "stopped" and not report.success, report.to_json()
+    assert report.retracted and report.inference_steps == 0
+    assert seen[-1] == 1.0 and 0.1 <= max(seen[:-1]) < 0.5
 
 
 def test_scan_command_without_a_model_says_how_to_get_one(tmp_path, capsys) -> None:

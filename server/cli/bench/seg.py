@@ -26,6 +26,7 @@ from learner.seg.infer import (
 from learner.seg.scan import selective_scan_ref
 from learner.seg.uvmunet import MambaBlock
 from server.cli.bench import timing_summary
+from server.dataroot import DataRoot
 from server.errors import InvalidArgument
 from server.pipelines.evaluate_seg import time_segmenter
 
@@ -55,7 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def segmenter_for(args: argparse.Namespace, arch: str) -> tuple[Segmenter, str]:
     """The newest trained model of `arch`, or an untrained one; and where it came from."""
     try:
-        path = latest_model(args.data / "models", arch="unet" if arch == "unet" else "uvmunet")
+        path = latest_model(
+            DataRoot(args.data).models, arch="unet" if arch == "unet" else "uvmunet"
+        )
         return Segmenter.load(path, threads=args.threads), str(path)
     except SegModelError:
         options = {"base": args.unet_base} if arch == "unet" else {}

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure and return the figures."""
     from playwright.sync_api import sync_playwright
 
+    from server.dataroot import DataRoot
     from server.errors import InvalidArgument
     from server.studio import StudioConfig, StudioError, start_studio
 
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             f"--viewport {args.viewport!r}: use WIDTHxHEIGHT, e.g. 1280x760"
         ) from None
     data = Path(args.data)
-    has_model = any((data / "models").glob("enbip-*/model.npz"))
+    has_model = bool(DataRoot(data).enbip_models())
     use_scan = has_model and not args.no_scan and args.rig == "sim"
     root = data if use_scan else Path(tempfile.mkdtemp(prefix="liverscan-bench-"))
     running = start_studio(StudioConfig(data_root=root, rig=args.rig), port=8380, api_port=8390)
