@@ -190,7 +190,7 @@ class DemosConfig:
     camera: bool = True
 
     def __post_init__(self) -> None:
-        from server.pipelines.scan_runner import check_placement
+        from server.pipelines.scan_config import check_placement
 
         if self.count < 1:
             raise BadArgument(f"count must be at least 1, got {self.count}")

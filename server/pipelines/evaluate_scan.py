@@ -23,17 +23,15 @@ import numpy as np
 from server.dataroot import DataRoot
 from server.errors import BadArgument
 from server.pipelines.progress import CancelToken, Progress, check
-from server.pipelines.scan_runner import (
+from server.pipelines.scan_config import (
     STRATEGIES,
     ScanHooks,
-    ScanReport,
     ScanRig,
     ScanRunConfig,
     Segment,
     as_root,
-    load_scan_model,
-    run_scan,
 )
+from server.pipelines.scan_runner import ScanReport, load_scan_model, run_scan
 
 
 def repeatability(positions: np.ndarray, quats: np.ndarray) -> tuple[float, float]:

@@ -3,7 +3,9 @@
 `run_scan` composes the lab (`sim`) and the policy (`learner.scan`): it reuses (or runs) the
 hand-eye calibration, loads the enBIP and segmentation models, moves the arm to a seeded start
 pose near home, steps :class:`learner.scan.ScanPolicy` until it is done and records every tick
-(kind=scan, source=autonomous) with stage, phase, phase velocity, ξ error and commands.
+(kind=scan, source=autonomous) with stage, phase, phase velocity, ξ error and commands. What a
+scan is asked to do (`ScanRunConfig`), its hooks and the rig it needs are in
+`server.pipelines.scan_config`.
 
 Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`):
 the policy reached φ ≥ 0.98 in S2 without any stop, and the probe pose at that moment is within
@@ -18,22 +20,20 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from learner.enbip import EnBIP
 from learner.manifold import quat_from_matrix
-from learner.rig import Rig, RigObservation
+from learner.rig import RigObservation
 from learner.scan import (
     HandEyeCalibration,
     MarkerSpec,
     Outcome,
-    ScanConfig,
     ScanModel,
     ScanPolicy,
     ScanResult,
@@ -44,175 +44,27 @@ from learner.scan import (
     calibration_poses,
 )
 from server.dataroot import CALIBRATION_FILE, ENBIP_FILE, ENBIP_META, ENBIP_PREFIX, DataRoot
-from server.errors import BadArgument, Cancelled, Unavailable
 from server.pipelines.progress import CancelToken, Progress
-
-if TYPE_CHECKING:
-    from sim.phantom import Phantom
+from server.pipelines.scan_config import (
+    CLEAR_VIEW_M,
+    STRATEGIES,
+    TRUTH_MASKS,
+    ScanHooks,
+    ScanInterrupted,
+    ScanObservation,
+    ScanRig,
+    ScanRunConfig,
+    ScanSetupError,
+    Segment,
+    as_root,
+    check_placement,
+)
 
 PLANE_TOL_MM = 5.0
 PLANE_TOL_DEG = 5.0
 START_JITTER_M = 0.015  # seeded offset of the start pose from home, per axis
-CLEAR_VIEW_M = (0.02, 0.14, 0.06)  # probe parking spot that keeps the arm out of the camera's view
 FIG7_PHASES = (0.2, 0.4, 0.6, 0.8)
 PROGRESS_EVERY_TICKS = 20  # one progress report per second of scan time
-TRUTH_MASKS = "truth"
-STRATEGIES = tuple(s.value for s in Strategy)
-
-Segment = Callable[[np.ndarray], np.ndarray]
-
-
-class ScanSetupError(Unavailable):
-    """A model or calibration the scan needs is missing or cannot be loaded."""
-
-
-class ScanInterrupted(Cancelled):
-    """Raised by `ScanHooks.on_tick` to end the scan at once, without retracting (the studio's
-    emergency stop); `run_scan` keeps the recording, finished with this outcome.
-
-    Args:
-        outcome: the reported outcome, e.g. `emergency_stop`.
-        message: why, in plain words.
-    """
-
-    def __init__(self, outcome: str, message: str) -> None:
-        super().__init__(message)
-        self.outcome = outcome
-        self.message = message
-
-
-# ---- the rig a simulated scan needs ------------------------------------------------------------
-
-
-class ScanObservation(RigObservation, Protocol):
-    """A rig observation plus the simulator's ground-truth liver mask (`truth_masks` only)."""
-
-    @property
-    def liver_mask_truth(self) -> np.ndarray:
-        """(256, 256) bool mask of the liver in the current frame."""
-        ...
-
-
-class ScanRig(Rig, Protocol):
-    """The `learner.rig.Rig` Protocol plus what only a simulated lab has: the phantom (its
-    placement and ground-truth standard plane) and the true camera pose. The policy sees the
-    `Rig` part only; the truth goes into the report's figures."""
-
-    @property
-    def phantom(self) -> Phantom: ...
-
-    @property
-    def T_base_camera_truth(self) -> np.ndarray:
-        """(4, 4) the camera's true pose in the base frame."""
-        ...
-
-    def observe(self) -> ScanObservation: ...
-
-    def tick(self) -> ScanObservation: ...
-
-    def close(self) -> None: ...
-
-
-# ---- what one scan is asked to do ----------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ScanRunConfig:
-    """The options of one scan, validated once on construction.
-
-    Attributes:
-        model: enBIP model id, folder or `latest`.
-        strategy: observation strategy A–D (Sec. 3.3.2); any case.
-        placement: phantom placement `A`, `B` or `x_m,y_m,yaw_deg`.
-        breathing_mm: respiratory motion amplitude; `breathing_period_s` its period.
-        seed: seeds every noise source: the rig (F/T, camera, speckle, IK), the start pose and
-            the enBIP ensemble.
-        record: record the scan as a session.
-        recalibrate: run the hand-eye calibration even if one is stored.
-        seg_model: segmentation model id/folder (None: the one the enBIP model was trained
-            with, else the newest; `truth`: the simulator's ground-truth masks, an oracle).
-        seg_threads: torch threads of the segmentation network (see `load_segmenter`).
-        keep_trace: keep per-tick series in the report (for figures).
-        policy: scan parameters (default: the paper's, with `strategy`).
-
-    Raises:
-        BadArgument: an option out of range, naming it.
-    """
-
-    model: str = "latest"
-    strategy: str = "A"
-    placement: str = "A"
-    breathing_mm: float = 0.0
-    breathing_period_s: float = 4.0
-    seed: int = 0
-    record: bool = True
-    recalibrate: bool = False
-    seg_model: str | None = None
-    seg_threads: int = 1
-    keep_trace: bool = False
-    policy: ScanConfig | None = field(default=None, compare=False)
-
-    def __post_init__(self) -> None:
-        strategy = str(self.strategy).strip().upper()
-        if strategy not in STRATEGIES:
-            raise BadArgument(f"strategy must be one of A, B, C or D, got {self.strategy!r}")
-        object.__setattr__(self, "strategy", strategy)
-        check_placement(self.placement)
-        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
-            raise BadArgument(
-                f"breathing amplitude must lie in [0, 30] mm, got {self.breathing_mm}"
-            )
-        if not (math.isfinite(self.breathing_period_s) and self.breathing_period_s > 0.0):
-            raise BadArgument(
-                f"breathing period must be a positive number of seconds, got "
-                f"{self.breathing_period_s}"
-            )
-        if not 0 <= self.seed < 2**31:
-            raise BadArgument(f"seed must lie in [0, 2^31), got {self.seed}")
-        if self.seg_threads < 1:
-            raise BadArgument(f"segmentation threads must be at least 1, got {self.seg_threads}")
-
-    def scan_config(self) -> ScanConfig:
-        """The policy's parameters, with this run's strategy."""
-        strategy = Strategy(self.strategy)
-        cfg = self.policy or ScanConfig(strategy=strategy, clear_view_position_m=CLEAR_VIEW_M)
-        return cfg if cfg.strategy is strategy else replace(cfg, strategy=strategy)
-
-
-def check_placement(placement: str) -> None:
-    """Raise BadArgument (in the simulator's words) unless `placement` names a placement."""
-    from sim.errors import PlacementError
-    from sim.phantom import parse_placement
-
-    try:
-        parse_placement(placement)
-    except PlacementError as exc:
-        raise BadArgument(str(exc)) from None
-
-
-@dataclass(frozen=True)
-class ScanHooks:
-    """What a caller watching a scan live (the studio) or standing in for a part (tests) plugs
-    into `run_scan`; every hook is optional.
-
-    Attributes:
-        on_tick: called with each observation and its report; it may raise `ScanInterrupted`
-            to end the scan at once (the recording is kept).
-        on_policy: called once with the policy before its first step (the studio reads the
-            planned S1 path and the enBIP prediction from it, read-only).
-        segmenter_factory: builds the segmentation function from the rig instead of loading
-            a stored model (tests use a stand-in; the commands never pass one).
-    """
-
-    on_tick: Callable[[ScanObservation, TickReport], None] | None = None
-    on_policy: Callable[[ScanPolicy], None] | None = None
-    segmenter_factory: Callable[[ScanRig], Segment] | None = None
-
-
-def as_root(root: DataRoot | str | Path) -> DataRoot:
-    """`root` as a DataRoot (callers may pass the folder)."""
-    return root if isinstance(root, DataRoot) else DataRoot(root)
-
 
 # ---- models ----------------------------------------------------------------------------------
 
@@ -732,11 +584,13 @@ def _report(
 
 __all__ = [
     "CALIBRATION_FILE",
+    "CLEAR_VIEW_M",
     "ENBIP_FILE",
     "ENBIP_META",
     "ENBIP_PREFIX",
     "PLANE_TOL_DEG",
     "PLANE_TOL_MM",
+    "STRATEGIES",
     "TRUTH_MASKS",
     "Outcome",
     "ScanHooks",
@@ -747,6 +601,8 @@ __all__ = [
     "ScanRunConfig",
     "ScanSetupError",
     "ScanTrace",
+    "Segment",
+    "as_root",
     "calibration_path",
     "check_placement",
     "enbip_dirs",

@@ -32,14 +32,14 @@ from server.studio.plan import ScanPlan, read_plan
 from server.studio.simloop import ExclusiveAborted, SimLoop
 
 if TYPE_CHECKING:
-    from server.pipelines.scan_runner import ScanRunConfig
+    from server.pipelines.scan_config import ScanRunConfig
 
 log = logging.getLogger(__name__)
 
 HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
 ESTOP_MESSAGE = "emergency stop: the arm stopped where it was"
 SHUTDOWN = ("interrupted", "the studio shut down during the scan")
-TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.pipelines.scan_runner.TRUTH_MASKS)
+TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.pipelines.scan_config.TRUTH_MASKS)
 PLAN_EVERY_TICKS = 4  # the scene's S1 path and enBIP prediction refresh at 5 Hz
 PLAN_POINTS = 25  # points along the predicted future path
 PLAN_MEMBERS = 8  # ensemble members drawn as the prediction's spread
@@ -91,7 +91,7 @@ class ScanOptions:
         """
         # imported here: the scan runner loads numba and OpenCV, which the studio's other
         # modes never need
-        from server.pipelines.scan_runner import ScanRunConfig
+        from server.pipelines.scan_config import ScanRunConfig
 
         return ScanRunConfig(
             model=self.model or "latest",
