@@ -10,6 +10,8 @@ from typing import Any
 from server.cli.hints import flag_hints
 
 FLAGS = {
+    "unknown phantom placement": "--placement",
+    "phantom placement": "--placement",
     "runs": "--runs",
     "strategies": "--strategies",
     "strategy": "--strategies",

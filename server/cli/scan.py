@@ -48,6 +48,8 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
 
 
 SCAN_FLAGS = {
+    "unknown phantom placement": "--placement",
+    "phantom placement": "--placement",
     "strategy": "--strategy",
     "breathing amplitude": "--breathing",
     "breathing period": "--breathing-period",

@@ -196,10 +196,9 @@ class DemosConfig:
             raise BadArgument(f"count must be at least 1, got {self.count}")
         if self.jobs < 1:
             raise BadArgument(f"jobs must be at least 1, got {self.jobs}")
-        if not (math.isfinite(self.breathing_amplitude_mm) and self.breathing_amplitude_mm >= 0):
-            raise BadArgument(
-                f"breathing amplitude must be at least 0 mm, got {self.breathing_amplitude_mm}"
-            )
+        amplitude = self.breathing_amplitude_mm
+        if not (math.isfinite(amplitude) and 0.0 <= amplitude <= 40.0):  # the phantom's bounds
+            raise BadArgument(f"breathing amplitude must lie in [0, 40] mm, got {amplitude}")
         check_placement(self.placement)
 
 

@@ -123,14 +123,14 @@ class ScanRunConfig:
             raise BadArgument(f"strategy must be one of A, B, C or D, got {self.strategy!r}")
         object.__setattr__(self, "strategy", strategy)
         check_placement(self.placement)
-        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
+        # the phantom's own bounds (`sim.phantom.Phantom`), checked before a rig is built
+        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 40.0):
             raise BadArgument(
-                f"breathing amplitude must lie in [0, 30] mm, got {self.breathing_mm}"
+                f"breathing amplitude must lie in [0, 40] mm, got {self.breathing_mm}"
             )
-        if not (math.isfinite(self.breathing_period_s) and self.breathing_period_s > 0.0):
+        if not (math.isfinite(self.breathing_period_s) and self.breathing_period_s >= 1.0):
             raise BadArgument(
-                f"breathing period must be a positive number of seconds, got "
-                f"{self.breathing_period_s}"
+                f"breathing period must be at least 1 s, got {self.breathing_period_s}"
             )
         if not 0 <= self.seed < 2**31:
             raise BadArgument(f"seed must lie in [0, 2^31), got {self.seed}")

@@ -3,6 +3,7 @@ one line with exit status 2 (never a traceback), naming the option to change."""
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -27,8 +28,9 @@ ROOT = Path(__file__).resolve().parents[2]
         ({"strategy": "E"}, r"strategy must be one of A, B, C or D, got 'E'"),
         ({"placement": "nowhere"}, r"unknown phantom placement 'nowhere'"),
         ({"placement": "0.1,0.3"}, r"unknown phantom placement"),
-        ({"breathing_mm": -1.0}, r"breathing amplitude must lie in \[0, 30\] mm"),
-        ({"breathing_period_s": 0.0}, r"breathing period must be a positive"),
+        ({"breathing_mm": -1.0}, r"breathing amplitude must lie in \[0, 40\] mm"),
+        ({"breathing_mm": math.nan}, r"breathing amplitude must lie in"),
+        ({"breathing_period_s": 0.5}, r"breathing period must be at least 1 s, got 0.5"),
         ({"seed": -1}, r"seed must lie in"),
         ({"seg_threads": 0}, r"segmentation threads must be at least 1"),
     ],
@@ -51,7 +53,7 @@ def test_scan_config_normalises_the_strategy() -> None:
         ({"strategies": ("A", "E")}, r"strategies must be a subset of A, B, C and D"),
         ({"strategies": (" ",)}, r"strategies must be a subset"),
         ({"placement": "nowhere"}, r"unknown phantom placement"),
-        ({"breathing_mm": 31.0}, r"breathing amplitude"),
+        ({"breathing_mm": 41.0}, r"breathing amplitude"),
     ],
 )
 def test_evaluate_scan_config_names_its_bad_setting(options: dict[str, Any], match: str) -> None:
@@ -99,6 +101,7 @@ def test_scan_errors_are_members_of_the_error_tree() -> None:
     ("argv", "words", "flag"),
     [
         (["scan", "--placement=nowhere"], "unknown phantom placement 'nowhere'", "--placement"),
+        (["evaluate", "scan", "--placement", "1,2"], "unknown phantom placement", "--placement"),
         (["scan", "--breathing", "-2"], "breathing amplitude", "--breathing"),
         (["evaluate", "scan", "--runs", "0"], "runs must be at least 1, got 0", "--runs"),
         (["evaluate", "scan", "--strategies", "A,X"], "strategies must be", "--strategies"),
@@ -115,8 +118,7 @@ def test_bad_options_exit_2_with_one_line(
     err = captured.err.strip()
     assert len(err.splitlines()) == 1, err
     assert words in err and "Traceback" not in err
-    if flag != "--placement":  # the simulator's own words say what a placement is
-        assert f"(option {flag})" in err
+    assert err.endswith(f"(option {flag})")
     assert not list(tmp_path.iterdir())  # refused before anything was written
 
 
