@@ -186,3 +186,25 @@ def test_a_cancelled_seg_dataset_leaves_the_old_one(tmp_path: Path) -> None:
     assert sorted(p.name for p in first.parent.iterdir()) == ["default"]
     replaced = build_seg_dataset(tmp_path, SegDatasetConfig(frames=3, overwrite=True)).path
     assert len(load_dataset(replaced)) == 3
+
+
+@pytest.mark.slow
+def test_evaluate_seg_reports_each_epoch_and_stops_when_cancelled(tmp_path: Path) -> None:
+    from server.pipelines.evaluate_seg import evaluate_segmentation
+    from server.pipelines.progress import CancelToken
+    from server.pipelines.seg_dataset import build_seg_dataset
+
+    build_seg_dataset(tmp_path, SegDatasetConfig(frames=8, seed=3))
+    token = CancelToken()
+    seen: list[tuple[float, str]] = []
+
+    def progress(fraction: float, message: str) -> None:
+        seen.append((fraction, message))
+        token.cancel()  # Cancel pressed during the first epoch
+
+    config = EvaluateSegConfig(folds=2, archs=("unet",), epochs=3, unet_base=4, threads=1)
+    with pytest.raises(Cancelled):
+        evaluate_segmentation(tmp_path, config, progress=progress, cancel=token)
+    assert len(seen) == 1 and seen[0][0] == pytest.approx(1 / 3 / 2)
+    assert seen[0][1].startswith("fold 1/2 unet: epoch 1, val Dice ")
+    assert not (tmp_path / "reports").exists()  # no half-written report
