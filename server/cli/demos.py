@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.errors import InvalidArgument, ServerError
+from server.cli.common import TqdmProgress
+from server.cli.hints import flag_hints
+from server.errors import ServerError
 from server.sessions.library import SessionLibrary, check_session
 from server.sessions.record import Outcome
 
@@ -78,32 +80,30 @@ def salvage_sessions(data: Path) -> None:
         print(line, file=sys.stderr)
 
 
+GENERATE_FLAGS = {
+    "count": "--count",
+    "jobs": "--jobs",
+    "breathing amplitude": "--breathing-mm",
+    "unknown phantom placement": "--placement",
+    "phantom placement": "--placement",
+}
+
+
 def _generate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from server.pipelines.demos import DemosConfig, generate_demos
 
-    from server.pipelines.demos import generate_demos
-
-    try:
-        from sim.phantom import parse_placement
-
-        parse_placement(args.placement)
-    except ValueError as exc:
-        raise InvalidArgument(str(exc)) from None
+    with flag_hints(GENERATE_FLAGS):
+        config = DemosConfig(
+            count=args.count,
+            placement=args.placement,
+            seed=args.seed,
+            jobs=args.jobs,
+            breathing_amplitude_mm=args.breathing_mm,
+            camera=not args.no_camera,
+        )
     salvage_sessions(args.data)
-    with tqdm(total=args.count, desc="demos", unit="demo", file=sys.stderr) as bar:
-        try:
-            report = generate_demos(
-                args.data,
-                count=args.count,
-                placement=args.placement,
-                seed=args.seed,
-                jobs=args.jobs,
-                breathing_amplitude_mm=args.breathing_mm,
-                camera=not args.no_camera,
-                on_done=lambda _: bar.update(1),
-            )
-        except ServerError as exc:
-            raise InvalidArgument(str(exc)) from None
+    with TqdmProgress("demos") as bar:
+        report = generate_demos(args.data, config, progress=bar)
     out = {
         "count": len(report.paths),
         "placement": args.placement,
@@ -180,10 +180,7 @@ def _each(args: argparse.Namespace, op: str) -> int:
     lib = SessionLibrary(args.data)
     done = []
     for sid in args.ids:
-        try:
-            path = lib.delete(sid) if op == "delete" else lib.restore(sid)
-        except ServerError as exc:
-            raise InvalidArgument(str(exc)) from None
+        path = lib.delete(sid) if op == "delete" else lib.restore(sid)
         done.append({"id": sid, "path": str(path)})
         if not args.json:
             print(f"{'trashed' if op == 'delete' else 'restored'} {sid} -> {path}")
@@ -202,11 +199,8 @@ def _restore(args: argparse.Namespace) -> int:
 
 def _trim(args: argparse.Namespace) -> int:
     lib = SessionLibrary(args.data)
-    try:
-        before = lib.load(args.id).info
-        entry = lib.trim(args.id, start_s=args.start, end_s=args.end)
-    except ServerError as exc:
-        raise InvalidArgument(str(exc)) from None
+    before = lib.load(args.id).info
+    entry = lib.trim(args.id, start_s=args.start, end_s=args.end)
     _print(
         args,
         entry.to_json(),
@@ -218,9 +212,6 @@ def _trim(args: argparse.Namespace) -> int:
 
 def _label(args: argparse.Namespace) -> int:
     lib = SessionLibrary(args.data)
-    try:
-        entry = lib.label(args.id, args.outcome, notes=args.notes)
-    except ServerError as exc:
-        raise InvalidArgument(str(exc)) from None
+    entry = lib.label(args.id, args.outcome, notes=args.notes)
     _print(args, entry.to_json(), f"labelled {entry.id} {entry.info.outcome}")
     return 0

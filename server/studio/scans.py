@@ -20,22 +20,26 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from server.studio.errors import BadRequest, Conflict, NotFound, Unavailable
+from server.dataroot import DataRoot
+from server.pipelines.progress import CancelToken
+from server.studio.errors import Conflict, NotFound, Unavailable
 from server.studio.ids import check_id
 from server.studio.plan import ScanPlan, read_plan
 from server.studio.simloop import ExclusiveAborted, SimLoop
 
+if TYPE_CHECKING:
+    from server.pipelines.scan_config import ScanRunConfig
+
 log = logging.getLogger(__name__)
 
-STRATEGIES = ("A", "B", "C", "D")
 HISTORY_TICKS = 400  # 20 s of plot history at 20 Hz
 ESTOP_MESSAGE = "emergency stop: the arm stopped where it was"
 SHUTDOWN = ("interrupted", "the studio shut down during the scan")
-TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.pipelines.scan_runner.TRUTH_MASKS)
+TRUTH_MASKS = "truth"  # ground-truth masks, no network (server.pipelines.scan_config.TRUTH_MASKS)
 PLAN_EVERY_TICKS = 4  # the scene's S1 path and enBIP prediction refresh at 5 Hz
 PLAN_POINTS = 25  # points along the predicted future path
 PLAN_MEMBERS = 8  # ensemble members drawn as the prediction's spread
@@ -63,30 +67,39 @@ class ScanOptions:
     seg_model: str = ""
 
     def validated(self) -> ScanOptions:
-        """Self, or raise BadRequest naming the bad option."""
+        """Self with the strategy upper-cased, or raise BadRequest naming the bad option (the
+        scan's own checks: `pipelines.scan_runner.ScanRunConfig`)."""
         if self.model:
             check_id(self.model, what="model id")
         if self.seg_model and self.seg_model != TRUTH_MASKS:
             check_id(self.seg_model, what="segmentation model id")
-        if self.strategy.upper() not in STRATEGIES:
-            raise BadRequest(f"strategy must be one of {', '.join(STRATEGIES)}")
-        if not (math.isfinite(self.breathing_mm) and 0.0 <= self.breathing_mm <= 30.0):
-            raise BadRequest("breathing_mm must lie in [0, 30]")
-        if not (0 <= self.seed < 2**31):
-            raise BadRequest("seed must lie in [0, 2^31)")
-        from sim.phantom import parse_placement
-
-        try:
-            parse_placement(self.placement)
-        except ValueError as exc:
-            raise BadRequest(str(exc)) from None
+        config = self.run_config()
         return ScanOptions(
             model=self.model,
             placement=self.placement,
-            strategy=self.strategy.upper(),
+            strategy=config.strategy,
             breathing_mm=float(self.breathing_mm),
             seed=int(self.seed),
             seg_model=self.seg_model,
+        )
+
+    def run_config(self) -> ScanRunConfig:
+        """These options as the scan runner's configuration.
+
+        Raises:
+            BadRequest: a bad option, named in words.
+        """
+        # imported here: the scan runner loads numba and OpenCV, which the studio's other
+        # modes never need
+        from server.pipelines.scan_config import ScanRunConfig
+
+        return ScanRunConfig(
+            model=self.model or "latest",
+            strategy=self.strategy,
+            placement=self.placement,
+            breathing_mm=self.breathing_mm,
+            seed=self.seed,
+            seg_model=self.seg_model or None,
         )
 
 
@@ -127,15 +140,15 @@ class ScanManager:
 
     def __init__(self, loop: SimLoop, data_root: Path) -> None:
         self.loop = loop
-        self.folder = Path(data_root) / "scans"
         self.data_root = Path(data_root)
+        self.folder = DataRoot(data_root).scans
         self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_TICKS)
         self.trail: deque[tuple[str, np.ndarray]] = deque(maxlen=4000)  # (stage, (3,) command)
         self.current: dict[str, Any] | None = None
         self.last: dict[str, Any] = {}
         self.plan = ScanPlan()  # replaced whole (sim thread), read by the UI thread
         self.policy: Any = None  # the running scan's policy (read it on the sim thread only)
-        self._stop_requested = False
+        self._cancel = CancelToken()
         self._estop = False
         self._lock = threading.Lock()
         self._on_end: list[Callable[[dict[str, Any]], None]] = []
@@ -156,18 +169,15 @@ class ScanManager:
             Conflict: a scan is running.  BadRequest: bad options.  Unavailable: no model yet.
         """
         opts = options.validated()
-        try:
-            from server.pipelines import scan_runner
-        except ImportError as exc:
-            raise Unavailable(f"autonomous scans are not available: {exc}") from None
-        from server.errors import ServerError
+        from server.pipelines import scan_runner
 
         with self._lock:
             if self.running:
                 raise Conflict("a scan is already running: stop it first")
+            config = opts.run_config()
             try:  # fail now, in plain words, rather than at the end of a background run
-                scan_runner.resolve_enbip(self.data_root, opts.model or "latest")
-            except ServerError as exc:
+                DataRoot(self.data_root).enbip_model(config.model)
+            except NotFound as exc:
                 raise Unavailable(str(exc)) from None
             scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
             record: dict[str, Any] = {
@@ -184,7 +194,7 @@ class ScanManager:
             self.last = {}
             self.plan = ScanPlan(version=self.plan.version + 1)
             self.policy = None
-            self._stop_requested = False
+            self._cancel = CancelToken()
             self._estop = False
             self.current = record
 
@@ -227,16 +237,10 @@ class ScanManager:
 
                 return scan_runner.run_scan(
                     self.data_root,
-                    model=opts.model or "latest",
-                    strategy=opts.strategy,
-                    placement=opts.placement,
-                    breathing_mm=opts.breathing_mm,
-                    seed=opts.seed,
+                    config,
                     rig=rig,
-                    on_tick=on_tick,
-                    should_stop=lambda: self._stop_requested,
-                    seg_model=opts.seg_model or None,
-                    on_policy=on_policy,
+                    hooks=scan_runner.ScanHooks(on_tick=on_tick, on_policy=on_policy),
+                    cancel=self._cancel,
                 )
 
             future = self.loop.run_exclusive("scan", scan)
@@ -256,7 +260,7 @@ class ScanManager:
         """Ask the running scan to stop (it retracts, then ends with outcome `stopped`)."""
         if not self.running:
             raise Conflict("no scan is running")
-        self._stop_requested = True
+        self._cancel.cancel()
         return self.status()
 
     def emergency_stop(self) -> None:
