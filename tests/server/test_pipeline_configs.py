@@ -143,8 +143,8 @@ def test_the_command_shows_no_traceback(tmp_path: Path) -> None:
         )
         assert done.returncode == 2, done.stderr
         assert "Traceback" not in done.stderr
-        # pybullet prints its build date on import (any `sim` import does it); the rest is ours
-        lines = [ln for ln in done.stderr.splitlines() if not ln.startswith("pybullet build")]
+        # one line: not even pybullet's banner (the physics engine loads only when a rig starts)
+        lines = done.stderr.splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"liverscan {argv[0]}: error: "), lines
 
 

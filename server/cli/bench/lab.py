@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from server.cli.bench import timing_summary
-from sim.rig import SimRig
+
+if TYPE_CHECKING:  # pybullet loads (and prints its banner) only when the benchmark runs
+    from sim.rig import SimRig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,6 +61,8 @@ def _time_ticks(rig: SimRig, n_ticks: int) -> tuple[list[float], list[float]]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    from sim.rig import SimRig
+
     """Time servo steps, ticks (with and without the B-mode simulator) and RGB-D frames."""
     out: dict[str, Any] = {}
     with SimRig(args.placement, seed=args.seed, ultrasound=True) as rig:
