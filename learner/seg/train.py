@@ -148,6 +148,7 @@ def fit(
     *,
     config: TrainConfig,
     progress: Callable[[EpochLog], None] | None = None,
+    on_batch: Callable[[int, int, int], None] | None = None,
     state_path: Path | None = None,
     init_state: Mapping[str, torch.Tensor] | None = None,
 ) -> TrainResult:
@@ -158,6 +159,9 @@ def fit(
         val: Validation frames for early stopping (not trained on).
         config: Options.
         progress: Called after every epoch.
+        on_batch: Called after every training step with `(epoch, batch, n_batches)` (0-based
+            epoch and batch). An exception it raises ends training and propagates: the way a
+            caller stops a run (and reports finer progress than per epoch).
         state_path: If given, the full training state is saved there after every epoch and a
             run finding a state file of the same config resumes from it.
         init_state: Weights to start from instead of the seeded initialisation (a model of
@@ -223,6 +227,7 @@ def fit(
         order = rng.permutation(len(train))
         model.train()
         total, seen, skipped = 0.0, 0, 0
+        n_batches = -(-len(order) // config.batch_size)
         for s in range(0, len(order), config.batch_size):
             idx = order[s : s + config.batch_size]
             imgs, msks = train.images[idx], y_all[idx]
@@ -239,12 +244,14 @@ def fit(
             loss.backward()
             # clipping as a guard: one bad batch must not turn the weights into NaN
             norm = nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP)
-            if not (torch.isfinite(loss) and torch.isfinite(norm)):
+            if torch.isfinite(loss) and torch.isfinite(norm):
+                opt.step()
+                total += loss.item() * len(idx)
+                seen += len(idx)
+            else:
                 skipped += 1
-                continue
-            opt.step()
-            total += loss.item() * len(idx)
-            seen += len(idx)
+            if on_batch is not None:
+                on_batch(epoch, s // config.batch_size, n_batches)
         sched.step()
         metrics = evaluate(model, val, batch_size=config.batch_size)
         log = EpochLog(

@@ -6,12 +6,12 @@ import argparse
 from types import ModuleType
 from typing import Any
 
+from server.cli import train_enbip, train_seg
 from server.cli.groups import register_group
-from server.pipelines import train_enbip, train_seg
 
 TRAINERS: dict[str, tuple[ModuleType, str]] = {
-    "seg": (train_seg, "train a liver segmentation network on simulated frames"),
-    "enbip": (train_enbip, "fit an enBIP model from demo sessions"),
+    "seg": (train_seg, train_seg.HELP),
+    "enbip": (train_enbip, train_enbip.HELP),
 }
 
 

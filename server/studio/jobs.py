@@ -1,7 +1,8 @@
 """Background jobs (training, evaluation): one thread each, with progress and cancel.
 
 Long work never runs in a UI callback or an API handler: they start a job and return its id.
-A job function receives a `JobContext` to report progress and to check for cancellation.
+A job function receives a `JobContext` to report progress and to check for cancellation; its
+`token` is the `CancelToken` a pipeline takes (`server.pipelines.progress`), set by Cancel.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from server.errors import Cancelled
+from server.pipelines.progress import CancelToken
 from server.studio.errors import Conflict, NotFound
 
 
@@ -28,34 +31,40 @@ class JobState(StrEnum):
     CANCELLED = "cancelled"
 
 
-class JobCancelled(Exception):
-    """Raised inside a job by `JobContext.check` after cancel was requested."""
+# Raised inside a job by `JobContext.check` after cancel was requested (the pipelines' error).
+JobCancelled = Cancelled
 
 
 @dataclass
 class JobContext:
-    """Handed to a job function: report progress, check for cancel."""
+    """Handed to a job function: report progress, check for cancel.
 
-    cancel_event: threading.Event = field(default_factory=threading.Event)
+    `report` has the signature of a pipeline's `Progress`; `token` is its `CancelToken`.
+    """
+
+    token: CancelToken = field(default_factory=CancelToken)
     progress: float = 0.0
     message: str = ""
 
     def report(self, progress: float, message: str = "") -> None:
-        """Set progress in [0, 1] with a short message; raises JobCancelled after cancel."""
+        """Set progress in [0, 1] with a short message; raises Cancelled after cancel."""
         self.progress = min(1.0, max(0.0, float(progress)))
         if message:
             self.message = message
         self.check()
 
     def check(self) -> None:
-        """Raise JobCancelled when cancel was requested."""
-        if self.cancel_event.is_set():
-            raise JobCancelled("cancelled")
+        """Raise Cancelled when cancel was requested."""
+        self.token.check()
+
+    def cancel(self) -> None:
+        """Ask the job to stop at its next check."""
+        self.token.cancel()
 
     @property
     def cancelled(self) -> bool:
         """Whether cancel was requested."""
-        return self.cancel_event.is_set()
+        return self.token.cancelled
 
 
 @dataclass
@@ -133,8 +142,9 @@ class JobManager:
             job.state = JobState.CANCELLED if job.ctx.cancelled else JobState.DONE
             if job.state == JobState.DONE:
                 job.ctx.progress = 1.0
-        except JobCancelled:
+        except Cancelled:
             job.state = JobState.CANCELLED
+            job.ctx.message = "cancelled"
         except Exception as exc:
             job.state = JobState.FAILED
             job.error = f"{type(exc).__name__}: {exc}"
@@ -166,13 +176,13 @@ class JobManager:
         """Ask a job to stop at its next progress report."""
         job = self.get(job_id)
         if job.state == JobState.RUNNING:
-            job.ctx.cancel_event.set()
+            job.ctx.cancel()
         return job
 
     def cancel_all(self, *, wait_s: float = 5.0) -> None:
         """Cancel every running job and wait a little for them to end."""
         for job in list(self._jobs.values()):
-            job.ctx.cancel_event.set()
+            job.ctx.cancel()
         deadline = time.time() + wait_s
         for job in list(self._jobs.values()):
             if job.thread is not None:

@@ -1,13 +1,12 @@
 """Trained models in the data folder, and training as a background job.
 
-Training itself is `liverscan train enbip` / `liverscan train seg` (`server/train_enbip.py`,
-`server/train_seg.py`); the studio runs the same `run(args)` on a job thread with the options
-the Train panel or `POST /api/models/train` chose.
+Training is `server.pipelines.train_enbip` / `server.pipelines.train_seg` (the same functions
+`liverscan train enbip|seg` calls); a job runs one with the options the Train panel or
+`POST /api/models/train` chose, its progress shown as the job's and its Cancel as the token.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from collections.abc import Callable
@@ -16,12 +15,18 @@ from typing import Any
 
 import numpy as np
 
-from server.studio.errors import BadRequest, Unavailable
+from server.dataroot import DataRoot
+from server.pipelines.progress import scaled
+from server.pipelines.train_enbip import TrainEnbipConfig, train_enbip
+from server.pipelines.train_seg import TrainSegConfig, dataset_folder, train_seg
+from server.studio.errors import BadRequest
 from server.studio.ids import check_id
 from server.studio.jobs import JobContext
 
 KINDS = ("enbip", "seg")
 MODEL_FILES = {"enbip": ("model.npz", "meta.json"), "seg": ("model.pt", "model.json")}
+# torch threads of a segmentation training job: the simulation loop keeps running beside it
+SEG_TRAIN_THREADS = 2
 
 
 def list_models(data_root: Path) -> list[dict[str, Any]]:
@@ -30,7 +35,7 @@ def list_models(data_root: Path) -> list[dict[str, Any]]:
     enBIP models are `enbip-*/model.npz` (+ `meta.json`), segmentation models
     `seg-<arch>-*/model.pt` (+ `model.json`).
     """
-    folder = Path(data_root) / "models"
+    folder = DataRoot(data_root).models
     if not folder.is_dir():
         return []
     out = []
@@ -68,7 +73,7 @@ def training_job(
     n_basis (enBIP basis count), seg_model (`uvmunet` or `unet`), epochs (seg).
 
     Raises:
-        BadRequest: bad options.  Unavailable: the trainer is not installed.
+        BadRequest: bad options.  Unavailable: no segmentation dataset to train on.
     """
     kind = str(request.get("kind", "enbip"))
     if kind not in KINDS:
@@ -78,14 +83,19 @@ def training_job(
         raise BadRequest("sessions must be a list of session ids")
     for sid in sessions:
         check_id(str(sid), what="session id")
-    data_root = Path(data_root)
+    root = DataRoot(data_root)
     if kind == "enbip":
-        return _enbip_job(data_root, request, [str(x) for x in sessions], list_sessions)
-    return _seg_job(data_root, request)
+        return _enbip_job(root, request, [str(x) for x in sessions], list_sessions)
+    return _seg_job(root, request)
+
+
+def _option(request: dict[str, Any], key: str, default: Any) -> Any:
+    value = request.get(key)
+    return default if value is None else value
 
 
 def _enbip_job(
-    data_root: Path,
+    root: DataRoot,
     request: dict[str, Any],
     sessions: list[str],
     list_sessions: Callable[[], list[dict[str, Any]]],
@@ -98,29 +108,21 @@ def _enbip_job(
         raise BadRequest(
             "enBIP training needs at least 2 demos labelled good: record or label some"
         )
-    n_basis = int(request.get("n_basis") or 15)
-    if not 3 <= n_basis <= 60:
-        raise BadRequest("n_basis must lie in [3, 60]")
-    try:
-        from server.pipelines.train_enbip import train_enbip
-    except ImportError as exc:
-        raise Unavailable(f"`liverscan train enbip` is not available: {exc}") from None
-    which = ",".join(sessions) if sessions else "good"
+    config = TrainEnbipConfig(
+        sessions=tuple(sessions) if sessions else "good",
+        n_basis=int(_option(request, "n_basis", 15)),
+    )
 
     def run(ctx: JobContext) -> Any:
-        ctx.report(0.02, "loading demos")
         t0 = time.time()
-
-        def progress(message: str) -> None:  # the trainer reports steps, not fractions
-            ctx.report(min(0.95, ctx.progress + 0.08), str(message))
-
-        record = train_enbip(data_root, sessions=which, n_basis=n_basis, progress=progress)
-        record = dict(record)
+        record = dict(
+            train_enbip(root, config, progress=scaled(ctx.report, 0.0, 0.95), cancel=ctx.token)
+        )
         record["fit_plot"] = fit_plot(Path(record["path"]) / "model.npz")
         ctx.report(1.0, f"trained in {time.time() - t0:.1f} s")
         return record
 
-    return "enbip", f"train enbip on {n} demos (B = {n_basis})", run
+    return "enbip", f"train enbip on {n} demos (B = {config.n_basis})", run
 
 
 def fit_plot(model_file: Path, *, n: int = 101) -> dict[str, Any] | None:
@@ -136,37 +138,19 @@ def fit_plot(model_file: Path, *, n: int = 101) -> dict[str, Any] | None:
 
 
 def _seg_job(
-    data_root: Path, request: dict[str, Any]
+    root: DataRoot, request: dict[str, Any]
 ) -> tuple[str, str, Callable[[JobContext], Any]]:
-    arch = str(request.get("seg_model") or "uvmunet")
-    if arch not in ("uvmunet", "unet"):
-        raise BadRequest("seg_model must be uvmunet or unet")
-    epochs = int(request.get("epochs") or 15)
-    if not 1 <= epochs <= 500:
-        raise BadRequest("epochs must lie in [1, 500]")
-    from server.pipelines import train_seg as module
-
-    parser = argparse.ArgumentParser(add_help=False)
-    module.add_arguments(parser)
-    args = parser.parse_args(["--arch", arch, "--epochs", str(epochs)])
-    args.data = data_root
-    args.json = True
-    dataset = (
-        Path(args.dataset)
-        if Path(args.dataset).is_dir()
-        else (data_root / "datasets" / "seg" / args.dataset)
+    config = TrainSegConfig(
+        arch=str(_option(request, "seg_model", "uvmunet")),  # type: ignore[arg-type]
+        epochs=int(_option(request, "epochs", 15)),
+        threads=SEG_TRAIN_THREADS,
     )
-    if not dataset.is_dir():
-        raise Unavailable(
-            f"no segmentation dataset at {dataset}: make one with `liverscan seg-dataset` "
-            "(or `liverscan bootstrap`)"
-        )
+    dataset_folder(root, config.dataset)  # none: refuse now, not in the job
 
     def run(ctx: JobContext) -> Any:
-        ctx.report(0.02, f"training {arch} for up to {epochs} epochs")
         t0 = time.time()
-        result = module.run(args)  # no progress hook: the bar moves at the end
+        result = train_seg(root, config, progress=ctx.report, cancel=ctx.token)
         ctx.report(1.0, f"trained in {time.time() - t0:.1f} s")
-        return result if isinstance(result, dict) else {"exit_code": result}
+        return result
 
-    return "seg", f"train seg {arch} ({epochs} epochs)", run
+    return "seg", f"train seg {config.arch} ({config.epochs} epochs)", run
