@@ -67,7 +67,7 @@ class TrainRequest(_Body):
 
     kind: Literal["enbip", "seg"] = "enbip"
     sessions: list[IdStr] = Field(default_factory=list, max_length=2000)
-    n_basis: int = Field(default=15, ge=3, le=60)
+    n_basis: int = 15  # checked by the training config (`TrainEnbipConfig`)
     seg_model: Literal["uvmunet", "unet"] = "uvmunet"
     epochs: int = Field(default=15, ge=1, le=500)
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from server.errors import Cancelled
+from server.errors import Cancelled, ServerError
 from server.pipelines.progress import CancelToken
 from server.studio.errors import Conflict, NotFound
 
@@ -145,6 +145,10 @@ class JobManager:
         except Cancelled:
             job.state = JobState.CANCELLED
             job.ctx.message = "cancelled"
+        except ServerError as exc:  # the user can act on the message: no traceback
+            job.state = JobState.FAILED
+            job.error = f"{type(exc).__name__}: {exc}"
+            job.ctx.message = "failed"
         except Exception as exc:
             job.state = JobState.FAILED
             job.error = f"{type(exc).__name__}: {exc}"

@@ -11,14 +11,14 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from server.dataroot import DataRoot
 from server.pipelines.progress import scaled
 from server.pipelines.train_enbip import TrainEnbipConfig, train_enbip
-from server.pipelines.train_seg import TrainSegConfig, dataset_folder, train_seg
+from server.pipelines.train_seg import Arch, TrainSegConfig, dataset_folder, train_seg
 from server.studio.errors import BadRequest
 from server.studio.ids import check_id
 from server.studio.jobs import JobContext
@@ -100,6 +100,10 @@ def _enbip_job(
     sessions: list[str],
     list_sessions: Callable[[], list[dict[str, Any]]],
 ) -> tuple[str, str, Callable[[JobContext], Any]]:
+    config = TrainEnbipConfig(
+        sessions=tuple(sessions) if sessions else "good",
+        n_basis=int(_option(request, "n_basis", 15)),
+    )
     good = [
         s["id"] for s in list_sessions() if s.get("kind") == "demo" and s.get("outcome") == "good"
     ]
@@ -108,10 +112,6 @@ def _enbip_job(
         raise BadRequest(
             "enBIP training needs at least 2 demos labelled good: record or label some"
         )
-    config = TrainEnbipConfig(
-        sessions=tuple(sessions) if sessions else "good",
-        n_basis=int(_option(request, "n_basis", 15)),
-    )
 
     def run(ctx: JobContext) -> Any:
         t0 = time.time()
@@ -141,7 +141,7 @@ def _seg_job(
     root: DataRoot, request: dict[str, Any]
 ) -> tuple[str, str, Callable[[JobContext], Any]]:
     config = TrainSegConfig(
-        arch=str(_option(request, "seg_model", "uvmunet")),  # type: ignore[arg-type]
+        arch=cast(Arch, str(_option(request, "seg_model", "uvmunet"))),  # the config checks it
         epochs=int(_option(request, "epochs", 15)),
         threads=SEG_TRAIN_THREADS,
     )

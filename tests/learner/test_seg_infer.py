@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -19,6 +20,14 @@ from learner.seg.infer import (
     load_model,
     save_model,
 )
+
+
+@pytest.fixture(autouse=True)
+def torch_threads() -> Iterator[None]:
+    """`Segmenter.load(threads=...)` sets torch's process-wide thread count: put it back."""
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +53,6 @@ def test_round_trip_gives_the_same_masks(tmp_path, frame):
     assert (mask != expected).mean() < 1e-3
     assert seg.arch == "uvmunet" and seg.meta["val_metrics"]["dice"] == 0.5
     assert torch.get_num_threads() == 1
-    torch.set_num_threads(2)
 
 
 def test_other_frame_sizes_are_resized(tmp_path):

@@ -9,7 +9,7 @@ import torch
 from learner.errors import LearnerError
 from learner.seg.data import synthetic_frames
 from learner.seg.infer import build_model
-from learner.seg.train import TrainConfig, evaluate, fit, split_indices
+from learner.seg.train import TrainConfig, evaluate, fit, has_echo, split_indices
 
 CONFIG = TrainConfig(arch="uvmunet", epochs=6, batch_size=4, lr=3e-3, patience=6, seed=0)
 
@@ -83,3 +83,27 @@ def test_split_indices_partition():
     assert split_indices(23, folds=10, seed=1)[3].tolist() == folds[3].tolist()
     with pytest.raises(LearnerError, match="folds must be"):
         split_indices(5, folds=6, seed=0)
+
+
+def test_on_batch_sees_every_step_and_its_exception_stops_training(frames):
+    train, val, _ = frames
+    train, val = train.subset(np.arange(12)), val.subset(np.arange(4))
+    config = TrainConfig(
+        arch="unet", options={"base": 4}, epochs=2, batch_size=5, seed=1, threads=1
+    )
+    calls: list[tuple[int, int, int]] = []
+    epochs: list[int] = []
+
+    class Stop(Exception):
+        pass
+
+    def on_batch(epoch: int, batch: int, n_batches: int) -> None:
+        calls.append((epoch, batch, n_batches))
+        if epoch == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit(train, val, config=config, on_batch=on_batch, progress=lambda h: epochs.append(h.epoch))
+    n = -(-int(has_echo(train.images).sum()) // config.batch_size)
+    assert n >= 2 and calls == [(0, b, n) for b in range(n)] + [(1, 0, n)]
+    assert epochs == [0]  # stopped within the second epoch, after its first step

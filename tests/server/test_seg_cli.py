@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -192,12 +196,46 @@ def test_evaluate_seg_models_tests_trained_models_without_training(data_root, ca
     assert "no segmentation model" in capsys.readouterr().err
 
 
-def test_user_errors_exit_2_with_a_message(tmp_path, capsys):
-    assert main(["train", "seg", "--data", str(tmp_path)]) == 2
-    assert "liverscan seg-dataset" in capsys.readouterr().err
-    assert main(["seg-dataset", "--data", str(tmp_path), "--frames", "0"]) == 2
-    assert "--frames" in capsys.readouterr().err
-    assert main(["evaluate", "seg", "--data", str(tmp_path), "--archs", "vit"]) == 2
-    assert "unknown network" in capsys.readouterr().err
-    assert main(["bench", "seg", "--data", str(tmp_path), "--runs", "0"]) == 2
-    assert "--runs" in capsys.readouterr().err
+USER_ERRORS = [
+    (["train", "seg"], "liverscan seg-dataset"),
+    (["seg-dataset", "--frames", "0"], "--frames"),
+    (["evaluate", "seg", "--archs", "vit"], "unknown network"),
+    (["bench", "seg", "--runs", "0"], "--runs"),
+    (["train", "seg", "--epochs", "0"], "epochs must be at least 1, got 0"),
+    (["train", "seg", "--batch-size", "0"], "batch size must be at least 1"),
+    (["train", "seg", "--frames", "2"], "frames must be at least 4"),
+    (["train", "seg", "--lr", "0"], r"learning rate must lie in \(0, 1\)"),
+    (["train", "seg", "--name", "../elsewhere"], "plain folder name"),
+    (["train", "enbip", "--n-basis", "1"], "basis functions must be a whole number from 2 to 60"),
+    (["train", "enbip", "--n-basis", "61"], "from 2 to 60"),
+    (["train", "enbip", "--sessions", ","], "--sessions: give good, all"),
+    (["train", "enbip", "--sessions", "nope"], "no session .nope."),
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"), USER_ERRORS, ids=[" ".join(a) for a, _ in USER_ERRORS]
+)
+def test_user_errors_exit_2_with_a_message(tmp_path, capsys, argv, message):
+    assert main([*argv, "--data", str(tmp_path)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"liverscan {argv[0]}: error: ")
+    assert re.search(message, line)
+
+
+@pytest.mark.parametrize(
+    "argv", [["train", "enbip", "--n-basis", "1"], ["train", "seg", "--epochs", "0"]]
+)
+def test_bad_options_end_without_a_traceback(tmp_path, argv):
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    done = subprocess.run(
+        [sys.executable, "-m", "server.cli", *argv, "--data", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and done.stdout == ""
+    errors = [line for line in done.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and errors[0].startswith("liverscan train: error: ")
