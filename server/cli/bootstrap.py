@@ -38,10 +38,13 @@ class PartLines:
         self._part = ""
 
     def __call__(self, fraction: float, message: str) -> None:
-        if not (self._part and message.startswith(f"{self._part}: ")):
+        inner = f"{self._part}: "
+        if self._part and message.startswith(inner):
+            self._bar(fraction, message[len(inner) :])
+        else:
             self._part = message
             tqdm.write(f"[bootstrap] {message}")
-        self._bar(fraction, message)
+            self._bar(fraction, "")
 
 
 def _run(args: argparse.Namespace) -> int:
