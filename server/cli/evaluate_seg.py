@@ -8,6 +8,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from server.cli.hints import flag_hints
+from server.cli.seg_options import add_training_arguments
 
 if TYPE_CHECKING:  # torch loads on first use, not with every `liverscan` command
     from server.pipelines.evaluate_seg import EvaluateSegConfig
@@ -50,36 +51,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "`liverscan seg-dataset --seed 11 --name heldout`)",
     )
     add_training_arguments(p)
-
-
-def add_training_arguments(p: argparse.ArgumentParser) -> None:
-    """The per-fold training options (the same flags, defaults and help as `train seg`)."""
-    p.add_argument(
-        "--dataset",
-        default="default",
-        help="dataset name under <data>/datasets/seg/ or a folder (default: default)",
-    )
-    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
-    p.add_argument("--epochs", type=int, default=15, help="most epochs (default 15)")
-    p.add_argument("--batch-size", type=int, default=8, help="frames per step (default 8)")
-    p.add_argument(
-        "--lr",
-        type=float,
-        default=2e-3,
-        help="AdamW learning rate (default 2e-3: twice [16]'s, for a budget of tens of epochs)",
-    )
-    p.add_argument(
-        "--patience",
-        type=int,
-        default=4,
-        help="early stop after this many epochs without a better val Dice (default 4)",
-    )
-    p.add_argument(
-        "--unet-base", type=int, default=16, help="UNet channels of the first level (default 16)"
-    )
-    p.add_argument("--no-augment", action="store_true", help="train without augmentation")
-    p.add_argument("--seed", type=int, default=0, help="seed of init, split, shuffling")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
 
 
 def config_from_args(args: argparse.Namespace) -> EvaluateSegConfig:

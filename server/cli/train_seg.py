@@ -9,12 +9,12 @@ from typing import Any
 
 from learner.seg.train import EpochLog
 from server.cli.common import TqdmProgress
+from server.cli.seg_options import add_training_arguments
 from server.dataroot import DataRoot
 from server.errors import BadArgument
 from server.pipelines.train_seg import (
     InitMismatch,
     TrainSegConfig,
-    add_training_arguments,
     dataset_folder,
     train_seg,
 )

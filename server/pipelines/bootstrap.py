@@ -59,7 +59,7 @@ def scripted_demo_count(root: DataRoot) -> int:
     """Scripted demo sessions in the library (reading only)."""
     from server.sessions.library import SessionLibrary
 
-    entries = SessionLibrary(root.path, salvage=False).list().sessions
+    entries = SessionLibrary(root.path).list().sessions
     return sum(
         1 for e in entries if str(e.info.kind) == "demo" and str(e.info.source) == "scripted"
     )
@@ -76,23 +76,21 @@ def _part(progress: Progress | None, span: tuple[float, float], title: str) -> P
     return report
 
 
-def _record_demos(root: DataRoot, config: BootstrapConfig, have: int, progress: Progress) -> int:
-    from server.pipelines.demos import generate_demos
+def _record_demos(
+    root: DataRoot,
+    config: BootstrapConfig,
+    have: int,
+    progress: Progress,
+    cancel: CancelToken | None,
+) -> int:
+    from server.pipelines.demos import DemosConfig, generate_demos
 
     count = config.demos - have
-    done = [0]
-
-    def one_done(_: str) -> None:
-        done[0] += 1
-        progress(done[0] / count, f"{done[0]}/{count} recorded")
-
     report = generate_demos(
-        root.path,
-        count=count,
-        placement=PLACEMENT,
-        seed=config.seed + have,
-        jobs=config.jobs,
-        on_done=one_done,
+        root,
+        DemosConfig(count=count, placement=PLACEMENT, seed=config.seed + have, jobs=config.jobs),
+        progress=progress,
+        cancel=cancel,
     )
     if report.failed:
         raise ServerError(
@@ -102,29 +100,17 @@ def _record_demos(root: DataRoot, config: BootstrapConfig, have: int, progress: 
     return len(report.paths)
 
 
-def _seg_dataset(root: DataRoot, config: BootstrapConfig) -> None:
-    from learner.errors import LearnerError
-    from learner.seg.data import SegDatasetWriter
-    from server.pipelines import seg_dataset
+def _seg_dataset(
+    root: DataRoot, config: BootstrapConfig, progress: Progress, cancel: CancelToken | None
+) -> None:
+    from server.pipelines.seg_dataset import SegDatasetConfig, build_seg_dataset
 
-    try:
-        writer = SegDatasetWriter(
-            root.seg_dataset(DATASET),
-            meta={
-                "source": "sim.ultrasound",
-                "seed": config.seed,
-                "frames": config.seg_frames,
-                "frames_per_phantom": seg_dataset.FRAMES_PER_PHANTOM,
-                "kinds": seg_dataset.KINDS,
-            },
-            overwrite=True,
-        )
-        seg_dataset.generate(
-            writer, frames=config.seg_frames, seed=config.seed, show_progress=False
-        )
-        writer.close()
-    except LearnerError as exc:
-        raise BadArgument(str(exc)) from exc
+    build_seg_dataset(
+        root,
+        SegDatasetConfig(frames=config.seg_frames, seed=config.seed, name=DATASET, overwrite=True),
+        progress=progress,
+        cancel=cancel,
+    )
 
 
 def bootstrap(
@@ -156,7 +142,7 @@ def bootstrap(
             f"recording {config.demos - have} scripted demos at placement {PLACEMENT} "
             f"({have} present)",
         )
-        _record_demos(root, config, have, part)
+        _record_demos(root, config, have, part, cancel)
         done["demos"] = config.demos - have
     else:
         report(SPANS["demos"][1], f"{have} scripted demos present")
@@ -167,12 +153,12 @@ def bootstrap(
         report(SPANS["seg"][1], f"segmentation model {seg.name} present")
     except NotFound:
         if not (root.seg_dataset(DATASET) / "dataset.json").is_file():
-            _part(
+            part = _part(
                 progress,
                 SPANS["dataset"],
                 f"simulating {config.seg_frames} segmentation training frames",
             )
-            _seg_dataset(root, config)
+            _seg_dataset(root, config, part, cancel)
         check(cancel)
         part = _part(
             progress, SPANS["seg"], "training the segmentation network (UltraLight VM-UNet)"

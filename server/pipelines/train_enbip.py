@@ -80,7 +80,7 @@ def select_sessions(root: DataRoot, sessions: str | tuple[str, ...]) -> list[Pat
     """
     from server.sessions.library import SessionLibrary
 
-    lib = SessionLibrary(root.path, salvage=False)
+    lib = SessionLibrary(root.path)
     if isinstance(sessions, str):
         entries = [e for e in lib.list().sessions if str(e.info.kind) == "demo"]
         if sessions == GOOD:

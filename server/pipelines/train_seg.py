@@ -10,7 +10,6 @@ continues from its per-epoch state file.
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import time
 from collections.abc import Callable
@@ -344,64 +343,3 @@ def _save_aside(folder: Path, write: Callable[[Path], Any]) -> None:
         part.rename(folder)
     finally:
         shutil.rmtree(part, ignore_errors=True)
-
-
-# ---- options shared with `evaluate seg` ------------------------------------------------------
-# `evaluate seg` still parses its options inside its pipeline module; these adapters go when it
-# takes a config of its own (`train seg` itself uses `TrainSegConfig`).
-
-
-def add_training_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by `train seg` and `evaluate seg`."""
-    p.add_argument(
-        "--dataset",
-        default="default",
-        help="dataset name under <data>/datasets/seg/ or a folder (default: default)",
-    )
-    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
-    p.add_argument("--epochs", type=int, default=15, help="most epochs (default 15)")
-    p.add_argument("--batch-size", type=int, default=8, help="frames per step (default 8)")
-    p.add_argument(
-        "--lr",
-        type=float,
-        default=2e-3,
-        help="AdamW learning rate (default 2e-3: twice [16]'s, for a budget of tens of epochs)",
-    )
-    p.add_argument(
-        "--patience",
-        type=int,
-        default=4,
-        help="early stop after this many epochs without a better val Dice (default 4)",
-    )
-    p.add_argument(
-        "--unet-base", type=int, default=16, help="UNet channels of the first level (default 16)"
-    )
-    p.add_argument("--no-augment", action="store_true", help="train without augmentation")
-    p.add_argument("--seed", type=int, default=0, help="seed of init, split, shuffling")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-
-
-def config_from_args(args: argparse.Namespace, arch: str) -> TrainConfig:
-    """The learner's options from the shared training options (for network `arch`).
-
-    Raises:
-        BadArgument: a value out of range.
-    """
-    return TrainSegConfig(
-        arch="unet" if arch == "unet" else "uvmunet",
-        dataset=args.dataset,
-        frames=args.frames,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        patience=args.patience,
-        unet_base=args.unet_base,
-        augment=not args.no_augment,
-        seed=args.seed,
-        threads=args.threads,
-    ).fit_config()
-
-
-def load_frames(args: argparse.Namespace) -> SegData:
-    """`dataset_frames` for the shared training options."""
-    return dataset_frames(DataRoot(args.data), args.dataset, frames=args.frames)
