@@ -1,4 +1,4 @@
-"""The rig: the only way the scan policy talks to hardware (DESIGN.md §2).
+"""The rig: the only way the scan policy talks to hardware (ARCHITECTURE.md, "The parts").
 
 `sim.rig.SimRig` satisfies these Protocols structurally; a real UR3 driver could later.
 Poses are 4x4 homogeneous matrices named `T_<to>_<from>`; wrenches are

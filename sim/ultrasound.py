@@ -1,6 +1,6 @@
 """Simulated B-mode ultrasound of a convex abdominal probe, with the ground-truth liver mask.
 
-Pipeline per frame (DESIGN.md §3), all on the polar grid of `n_lines` beam lines × `n_samples`
+Pipeline per frame, all on the polar grid of `n_lines` beam lines × `n_samples`
 depth samples, then one scan conversion with maps precomputed once:
 
 1. geometry: the beam lines fan out from the convex face (radius ≈ 50 mm) of the probe; each

@@ -1,4 +1,4 @@
-"""The UR3 arm with a flange-mounted F/T sensor and a convex ultrasound probe (DESIGN.md §3).
+"""The UR3 arm with a flange-mounted F/T sensor and a convex ultrasound probe.
 
 The arm comes from `example-robot-data`'s `ur_description` (real UR3 meshes). Its URDF effort
 and speed limits are replaced by the UR3 data-sheet values, and two links are appended to the

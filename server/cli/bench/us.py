@@ -1,4 +1,4 @@
-"""`liverscan bench us`: one simulated 256x256 B-mode frame (DESIGN.md §3).
+"""`liverscan bench us`: one simulated 256x256 B-mode frame.
 
 Times `UltrasoundSim.frame` end to end (wall clock, and the CPU time of the process): slicing
 the label volume at the probe pose, tissue-fixed speckle, transmission, PSF blur, log
