@@ -9,18 +9,37 @@ studio has an access token, every mutating call needs it (`Authorization: Bearer
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path as FsPath
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, Header, Path, Query, Request
+from fastapi import Depends, FastAPI, Path, Query, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, StreamingResponse
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
 
+from server.errors import Cancelled, InvalidSession
+from server.studio.api_types import (
+    ErrorBody,
+    Health,
+    JobList,
+    JobView,
+    LabelRequest,
+    LiveState,
+    ModelList,
+    ScanList,
+    ScanRecord,
+    ScanRequest,
+    ScanStatus,
+    SessionList,
+    SessionSummary,
+    Stopped,
+    TrainRequest,
+    TrashState,
+    TrimRequest,
+)
 from server.studio.errors import (
     BadRequest,
     Conflict,
@@ -39,60 +58,67 @@ API_VERSION = "1"
 SessionId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="session id")]
 JobId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="job id")]
 ScanId = Annotated[str, Path(pattern=ID_PATTERN, max_length=128, description="scan id")]
-IdStr = Annotated[str, Field(pattern=ID_PATTERN, max_length=128)]
 
-_STATUS = {BadRequest: 400, NotInControl: 403, NotFound: 404, Conflict: 409, Unavailable: 409}
-
-
-class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class LabelRequest(_Body):
-    """Outcome label and optional notes of a session."""
-
-    outcome: Literal["good", "bad", "unlabelled"]
-    notes: str | None = Field(default=None, max_length=4000)
-
-
-class TrimRequest(_Body):
-    """Seconds from the session start to keep; both omitted: cut the idle ends."""
-
-    start_s: float | None = Field(default=None, ge=0.0, le=1e6, allow_inf_nan=False)
-    end_s: float | None = Field(default=None, ge=0.0, le=1e6, allow_inf_nan=False)
-
-
-class TrainRequest(_Body):
-    """What to train and from which sessions (default: demos labelled good)."""
-
-    kind: Literal["enbip", "seg"] = "enbip"
-    sessions: list[IdStr] = Field(default_factory=list, max_length=2000)
-    n_basis: int = Field(default=15, ge=3, le=60)
-    seg_model: Literal["uvmunet", "unet"] = "uvmunet"
-    epochs: int = Field(default=15, ge=1, le=500)
+# The server error tree as HTTP statuses (the first class that matches wins; any other
+# ServerError is a bad request). Unavailable is 409, not 503: what is missing (a trained model,
+# a dataset) is the caller's to make, the server itself is fine.
+STATUS_OF_ERROR: tuple[tuple[type[Exception], int], ...] = (
+    (BadRequest, 400),
+    (InvalidSession, 400),
+    (NotInControl, 403),
+    (NotFound, 404),
+    (Conflict, 409),
+    (Unavailable, 409),
+    (Cancelled, 409),
+)
+ERROR_MEANING = {
+    400: "bad input (the message names it)",
+    401: "the studio needs its access token for changes",
+    404: "no such session, job or scan",
+    409: "does not fit the studio's state now (a scan runs, no model yet)",
+    422: "the request does not match this schema (the message names the field)",
+}
 
 
-class ScanRequest(_Body):
-    """The options of `liverscan scan`."""
-
-    model: str = Field(default="", max_length=128, pattern=r"^$|" + ID_PATTERN)
-    placement: str = Field(default="A", min_length=1, max_length=64)
-    strategy: Literal["A", "B", "C", "D"] = "A"
-    breathing_mm: float = Field(default=0.0, ge=0.0, le=30.0, allow_inf_nan=False)
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    seg_model: str = Field(
-        default="",
-        max_length=128,
-        pattern=r"^$|" + ID_PATTERN,
-        description="segmentation model id; '' = the enBIP model's (or the newest); "
-        "'truth' = the simulator's ground-truth masks",
-    )
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` for these error statuses, each an `ErrorBody`."""
+    return {c: {"model": ErrorBody, "description": ERROR_MEANING[c]} for c in codes}
 
 
-class Message(BaseModel):
-    """An error or a short acknowledgement."""
+READ_ERRORS = _errors(422)
+READ_ONE_ERRORS = _errors(404, 422)
+SESSION_WRITE_ERRORS = _errors(400, 401, 404, 409, 422)
 
-    detail: str
+
+# The two ways to send the access token, as OpenAPI security schemes (not parameters).
+_bearer = HTTPBearer(auto_error=False, description="the studio's access token")
+_token_header = APIKeyHeader(
+    name="X-LiverScan-Token", auto_error=False, description="the studio's access token"
+)
+BearerToken = Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+HeaderToken = Annotated[str | None, Security(_token_header)]
+
+
+# One server-sent event of /api/events (Open API 3.1: the schema of a stream describes each
+# event; its `data` is a LiveState as JSON).
+LIVE_EVENT_SCHEMA = {
+    "type": "object",
+    "required": ["event", "data"],
+    "properties": {
+        "event": {"const": "live"},
+        "data": {
+            "type": "string",
+            "contentMediaType": "application/json",
+            "contentSchema": {"$ref": "#/components/schemas/LiveState"},
+        },
+    },
+}
+
+
+class EventStream(StreamingResponse):
+    """Server-sent events."""
+
+    media_type = "text/event-stream"
 
 
 def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
@@ -114,7 +140,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
 
     @app.exception_handler(StudioError)
     async def studio_error(request: Request, exc: StudioError) -> JSONResponse:
-        status = next((s for cls, s in _STATUS.items() if isinstance(exc, cls)), 400)
+        status = next((s for cls, s in STATUS_OF_ERROR if isinstance(exc, cls)), 400)
         return JSONResponse({"detail": str(exc)}, status_code=status)
 
     @app.exception_handler(RequestValidationError)
@@ -126,12 +152,11 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         return JSONResponse({"detail": "invalid request: " + "; ".join(parts)}, status_code=422)
 
     def require_token(
-        authorization: Annotated[str | None, Header()] = None,
-        x_liverscan_token: Annotated[str | None, Header()] = None,
+        authorization: BearerToken = None, x_liverscan_token: HeaderToken = None
     ) -> None:
         token = x_liverscan_token
-        if token is None and authorization and authorization.lower().startswith("bearer "):
-            token = authorization[7:].strip()
+        if token is None and authorization is not None:
+            token = authorization.credentials.strip()
         if not studio.access.token_ok(token):
             raise _Unauthorized()
 
@@ -150,58 +175,72 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         )
 
     write = [Depends(require_token)]
-    errors: dict[int | str, dict[str, Any]] = {
-        s: {"model": Message} for s in (400, 401, 403, 404, 409)
-    }
 
     # ---- health and live state -------------------------------------------------------------
     @app.get("/api/health", tags=["studio"])
-    def health() -> dict[str, Any]:
+    def health() -> Health:
         """Whether the studio runs, and how well its loop keeps time."""
         stats = studio.loop.stats()
-        return {
-            "status": "ok" if studio.loop.running else "stopped",
-            "api_version": API_VERSION,
-            "uptime_s": round(time.time() - studio.started_s, 1),
-            "viser_url": app.state.viser_url,
-            "rig": studio.config.rig,
-            "ticks": stats.ticks,
-            "missed_ticks": stats.missed,
-            "tick_ms_median": round(stats.tick_ms_median, 3),
-            "token_required": not studio.access.open,
-        }
+        return Health(
+            status="ok" if studio.loop.running else "stopped",
+            api_version=API_VERSION,
+            uptime_s=round(time.time() - studio.started_s, 1),
+            viser_url=app.state.viser_url,
+            rig=studio.config.rig,
+            ticks=stats.ticks,
+            missed_ticks=stats.missed,
+            tick_ms_median=round(stats.tick_ms_median, 3),
+            token_required=not studio.access.open,
+        )
 
-    @app.get("/api/live", tags=["studio"])
+    @app.get(
+        "/api/live", tags=["studio"], response_model=LiveState, response_model_exclude_unset=True
+    )
     def live() -> dict[str, Any]:
         """Mode, stage, phase, force, recording and control right now."""
         return studio.live()
 
-    @app.get("/api/events", tags=["studio"])
+    @app.get(
+        "/api/events",
+        tags=["studio"],
+        response_class=EventStream,
+        responses={
+            200: {
+                "description": "`event: live` messages whose `data` is a LiveState object",
+                "content": {"text/event-stream": {"schema": LIVE_EVENT_SCHEMA}},
+            },
+            422: {  # a rejected request is JSON, not the stream (ErrorBody, as everywhere)
+                "description": ERROR_MEANING[422],
+                "content": {
+                    "application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}
+                },
+            },
+        },
+    )
     async def events(
         rate_hz: Annotated[float, Query(gt=0.0, le=20.0)] = 5.0,
         limit: Annotated[int, Query(ge=0, le=100000, description="0 = endless")] = 0,
-    ) -> StreamingResponse:
+    ) -> EventStream:
         """Server-sent events: one `live` JSON object per message, for dashboards."""
 
         async def stream() -> AsyncIterator[str]:
             n = 0
             while limit == 0 or n < limit:
-                yield f"event: live\ndata: {json.dumps(studio.live())}\n\n"
+                state = LiveState.model_validate(studio.live())
+                yield f"event: live\ndata: {state.model_dump_json(exclude_unset=True)}\n\n"
                 n += 1
                 await asyncio.sleep(1.0 / rate_hz)
 
-        return StreamingResponse(
-            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
-        )
+        return EventStream(stream(), headers={"Cache-Control": "no-cache"})
 
-    @app.post("/api/stop", tags=["studio"], dependencies=write, responses=errors)
-    def emergency_stop() -> dict[str, Any]:
+    @app.post("/api/stop", tags=["studio"], dependencies=write, responses=_errors(401))
+    def emergency_stop() -> Stopped:
         """Emergency stop: scan and guidance end, the arm holds its pose."""
         studio.emergency_stop(None)
-        return {"stopped": True}
+        return Stopped(stopped=True)
 
     # ---- sessions ----------------------------------------------------------------------------
-    @app.get("/api/sessions", tags=["sessions"])
+    @app.get("/api/sessions", tags=["sessions"], response_model=SessionList, responses=READ_ERRORS)
     def list_sessions(trash: bool = False) -> dict[str, Any]:
         """Every session with its metadata and quality figures (newest first)."""
         return {
@@ -209,7 +248,12 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
             "problems": studio.session_problems(),
         }
 
-    @app.get("/api/sessions/{session_id}", tags=["sessions"], responses=errors)
+    @app.get(
+        "/api/sessions/{session_id}",
+        tags=["sessions"],
+        response_model=SessionSummary,
+        responses=_errors(400, 404, 422),
+    )
     def get_session(session_id: SessionId) -> dict[str, Any]:
         """One session's metadata."""
         return studio.get_session(session_id)
@@ -217,8 +261,16 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
     @app.get(
         "/api/sessions/{session_id}/download",
         tags=["sessions"],
-        responses=errors,
         response_class=FileResponse,
+        responses={
+            200: {
+                "description": "the MCAP file",
+                "content": {
+                    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+                },
+            },
+            **READ_ONE_ERRORS,
+        },
     )
     def download_session(session_id: SessionId) -> FileResponse:
         """The session's MCAP file (opens in Foxglove)."""
@@ -226,7 +278,11 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
     @app.delete(
-        "/api/sessions/{session_id}", tags=["sessions"], dependencies=write, responses=errors
+        "/api/sessions/{session_id}",
+        tags=["sessions"],
+        dependencies=write,
+        response_model=TrashState,
+        responses=SESSION_WRITE_ERRORS,
     )
     def delete_session(session_id: SessionId) -> dict[str, Any]:
         """Move a session to the trash."""
@@ -236,77 +292,125 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         "/api/sessions/{session_id}/restore",
         tags=["sessions"],
         dependencies=write,
-        responses=errors,
+        response_model=TrashState,
+        responses=SESSION_WRITE_ERRORS,
     )
     def restore_session(session_id: SessionId) -> dict[str, Any]:
         """Bring a session back from the trash."""
         return studio.restore_session(None, session_id)
 
     @app.post(
-        "/api/sessions/{session_id}/label", tags=["sessions"], dependencies=write, responses=errors
+        "/api/sessions/{session_id}/label",
+        tags=["sessions"],
+        dependencies=write,
+        response_model=SessionSummary,
+        responses=SESSION_WRITE_ERRORS,
     )
     def label_session(session_id: SessionId, body: LabelRequest) -> dict[str, Any]:
         """Set the outcome label (good / bad / unlabelled) and optionally the notes."""
         return studio.label_session(None, session_id, outcome=body.outcome, notes=body.notes)
 
     @app.post(
-        "/api/sessions/{session_id}/trim", tags=["sessions"], dependencies=write, responses=errors
+        "/api/sessions/{session_id}/trim",
+        tags=["sessions"],
+        dependencies=write,
+        response_model=SessionSummary,
+        responses=SESSION_WRITE_ERRORS,
     )
     def trim_session(session_id: SessionId, body: TrimRequest) -> dict[str, Any]:
         """Keep only part of a session."""
         return studio.trim_session(None, session_id, start_s=body.start_s, end_s=body.end_s)
 
     # ---- models and jobs ---------------------------------------------------------------------
-    @app.get("/api/models", tags=["models"])
+    @app.get("/api/models", tags=["models"], response_model=ModelList)
     def list_models() -> dict[str, Any]:
         """Trained enBIP and segmentation models."""
         return {"models": studio.list_models()}
 
     @app.post(
-        "/api/models/train", tags=["models"], dependencies=write, responses=errors, status_code=202
+        "/api/models/train",
+        tags=["models"],
+        dependencies=write,
+        response_model=JobView,
+        responses=_errors(400, 401, 409, 422),
+        status_code=202,
     )
     def train(body: TrainRequest) -> dict[str, Any]:
         """Start a training job; follow it at /api/jobs/{id}."""
         job = studio.train(None, body.model_dump())
         return job.to_dict()
 
-    @app.get("/api/jobs", tags=["jobs"])
+    @app.get("/api/jobs", tags=["jobs"], response_model=JobList)
     def list_jobs() -> dict[str, Any]:
         """Every job (newest first) with progress."""
         return {"jobs": [j.to_dict() for j in studio.jobs.list()]}
 
-    @app.get("/api/jobs/{job_id}", tags=["jobs"], responses=errors)
+    @app.get("/api/jobs/{job_id}", tags=["jobs"], response_model=JobView, responses=READ_ONE_ERRORS)
     def get_job(job_id: JobId) -> dict[str, Any]:
         """One job's progress and result."""
         return studio.jobs.get(job_id).to_dict()
 
-    @app.post("/api/jobs/{job_id}/cancel", tags=["jobs"], dependencies=write, responses=errors)
+    @app.post(
+        "/api/jobs/{job_id}/cancel",
+        tags=["jobs"],
+        dependencies=write,
+        response_model=JobView,
+        responses=_errors(401, 404, 422),
+    )
     def cancel_job(job_id: JobId) -> dict[str, Any]:
         """Ask a job to stop at its next progress report."""
         return studio.cancel_job(None, job_id).to_dict()
 
     # ---- scans -------------------------------------------------------------------------------
-    @app.get("/api/scans", tags=["scans"])
+    @app.get(
+        "/api/scans", tags=["scans"], response_model=ScanList, response_model_exclude_unset=True
+    )
     def list_scans() -> dict[str, Any]:
         """Stored scans (newest first) and the current one."""
         return {"current": studio.scans.status(), "scans": studio.scans.list()}
 
-    @app.post("/api/scans", tags=["scans"], dependencies=write, responses=errors, status_code=201)
+    @app.post(
+        "/api/scans",
+        tags=["scans"],
+        dependencies=write,
+        response_model=ScanRecord,
+        response_model_exclude_unset=True,
+        responses=_errors(400, 401, 409, 422),
+        status_code=201,
+    )
     def start_scan(body: ScanRequest) -> dict[str, Any]:
         """Start an autonomous scan (S1 then S2) with the scan command's options."""
         return studio.start_scan(None, ScanOptions(**body.model_dump()))
 
-    @app.get("/api/scans/current", tags=["scans"])
+    @app.get(
+        "/api/scans/current",
+        tags=["scans"],
+        response_model=ScanStatus,
+        response_model_exclude_unset=True,
+    )
     def scan_status() -> dict[str, Any]:
         """The running (or last) scan with its live status."""
         return studio.scans.status()
 
-    @app.post("/api/scans/stop", tags=["scans"], dependencies=write, responses=errors)
+    @app.post(
+        "/api/scans/stop",
+        tags=["scans"],
+        dependencies=write,
+        response_model=ScanStatus,
+        response_model_exclude_unset=True,
+        responses=_errors(401, 409),
+    )
     def stop_scan() -> dict[str, Any]:
         """Stop the running scan (the probe retracts)."""
         return studio.stop_scan(None)
 
-    @app.get("/api/scans/{scan_id}", tags=["scans"], responses=errors)
+    @app.get(
+        "/api/scans/{scan_id}",
+        tags=["scans"],
+        response_model=ScanRecord,
+        response_model_exclude_unset=True,
+        responses=READ_ONE_ERRORS,
+    )
     def get_scan(scan_id: ScanId) -> dict[str, Any]:
         """A scan's record and its JSON report (the keys of `liverscan scan --json`)."""
         return studio.scans.get(scan_id)

@@ -2,7 +2,9 @@
 
 The viser panels and the FastAPI routes both call these methods, so the two cannot diverge.
 Methods that act take `client` (a viser client id, or None for an API caller already checked
-for the token) and raise `NotInControl` for watchers.
+for the token) and raise `NotInControl` for watchers. Where they change what the panels show
+(sessions, models, jobs, scans) they emit a studio event (`server.studio.events`); the panels
+subscribe to those, never to each other.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 
 from server.studio.control import AccessControl
 from server.studio.errors import BadRequest, Conflict, NotFound, StudioError, Unavailable
+from server.studio.events import EventHub, StudioEvent
 from server.studio.guide import GuideController, GuideLimits
 from server.studio.ids import check_id
 from server.studio.jobs import Job, JobManager
@@ -25,6 +28,7 @@ from server.studio.scans import ScanManager, ScanOptions
 from server.studio.simloop import SimLoop, TickSnapshot
 
 RigKind = Literal["sim", "fake"]
+TRAINING_KINDS = ("enbip", "seg")  # the job kinds of `server.studio.models.training_job`
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,7 @@ class Studio:
         for sub in ("sessions", "models", "scans", "reports"):
             (self.data_root / sub).mkdir(parents=True, exist_ok=True)
         self.access = AccessControl(config.token)
+        self.events = EventHub()
         self.loop = SimLoop(
             rig_factory(config.rig),
             realtime=config.realtime,
@@ -90,21 +95,35 @@ class Studio:
         self.guide: GuideController | None = None
         self.started_s = time.time()
         self.estopped = False
-        self._notifiers: list[Callable[[str, str, str], None]] = []
-        self.scans.on_end(
-            lambda scan: self.notify(
-                "Scan finished",
-                f"{scan.get('outcome', '?')}: {scan.get('message', '')}",
-                "info" if scan.get("outcome") == "completed" else "warning",
-            )
+        self.scans.on_end(self._scan_ended)
+        self.jobs.on_finish(self._job_finished)
+
+    def _scan_ended(self, scan: dict[str, Any]) -> None:
+        """A scan ended (sim thread): its recording is a new session."""
+        self.notify(
+            "Scan finished",
+            f"{scan.get('outcome', '?')}: {scan.get('message', '')}",
+            "info" if scan.get("outcome") == "completed" else "warning",
         )
-        self.jobs.on_finish(
-            lambda job: self.notify(
-                f"Job {job.state}",
-                f"{job.title}: {job.error or job.ctx.message}",
-                "info" if job.state == "done" else "warning",
-            )
+        session = Path(str(scan.get("session") or "")).name.removesuffix(".mcap")
+        self.events.emit(
+            StudioEvent.SCAN_FINISHED,
+            id=scan.get("id"),
+            outcome=scan.get("outcome"),
+            session=session,
         )
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=session, change="scanned")
+
+    def _job_finished(self, job: Job) -> None:
+        """A job ended (its own thread); a finished training job is a new model."""
+        self.notify(
+            f"Job {job.state}",
+            f"{job.title}: {job.error or job.ctx.message}",
+            "info" if job.state == "done" else "warning",
+        )
+        self.events.emit(StudioEvent.JOB_FINISHED, id=job.id, kind=job.kind, state=str(job.state))
+        if job.state == "done" and job.kind in TRAINING_KINDS:
+            self.events.emit(StudioEvent.MODELS_CHANGED, job=job.id, kind=job.kind)
 
     # ---- life cycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -120,22 +139,23 @@ class Studio:
         self.loop.start()
 
     def close(self) -> None:
-        """Stop everything: jobs, the take, the scan and the loop."""
+        """Stop everything: jobs, the take, the scan, the loop and the event dispatcher."""
         self.jobs.cancel_all(wait_s=2.0)
         self.take.abort_quietly()
         self.loop.stop()
+        self.events.close()
 
-    def on_notify(self, fn: Callable[[str, str, str], None]) -> None:
-        """Call `fn(title, body, level)` for messages every browser should see."""
-        self._notifiers.append(fn)
+    def on_notify(self, fn: Callable[[str, str, str], None]) -> Callable[[], None]:
+        """Call `fn(title, body, level)` for messages every browser should see; returns the
+        function that unsubscribes."""
+        return self.events.subscribe(
+            StudioEvent.NOTICE,
+            lambda e: fn(str(e.data["title"]), str(e.data["body"]), str(e.data["level"])),
+        )
 
     def notify(self, title: str, body: str, level: str = "info") -> None:
         """Tell every browser something (level: info, warning, error)."""
-        for fn in list(self._notifiers):
-            try:
-                fn(title, body, level)
-            except Exception:
-                pass
+        self.events.emit(StudioEvent.NOTICE, title=title, body=body, level=level)
 
     # ---- live state ------------------------------------------------------------------------
     def latest(self) -> TickSnapshot | None:
@@ -257,7 +277,9 @@ class Studio:
         self.access.require(client)
         if outcome not in ("good", "bad", "unlabelled"):
             raise BadRequest("outcome must be good, bad or unlabelled")
-        return self.take.keep(outcome=outcome, notes=notes)
+        kept = self.take.keep(outcome=outcome, notes=notes)
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=kept["id"], change="kept")
+        return kept
 
     def discard_recording(self, client: int | None) -> None:
         """Throw the stopped take away."""
@@ -354,6 +376,7 @@ class Studio:
         self.access.require(client)
         check_id(session_id, what="session id")
         _sessions_call(self.library().delete, session_id)
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=session_id, change="trashed")
         return {"id": session_id, "trashed": True}
 
     def restore_session(self, client: int | None, session_id: str) -> dict[str, Any]:
@@ -361,6 +384,7 @@ class Studio:
         self.access.require(client)
         check_id(session_id, what="session id")
         _sessions_call(self.library().restore, session_id)
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=session_id, change="restored")
         return {"id": session_id, "trashed": False}
 
     def label_session(
@@ -372,6 +396,7 @@ class Studio:
         if outcome not in ("good", "bad", "unlabelled"):
             raise BadRequest("outcome must be good, bad or unlabelled")
         entry = _sessions_call(self.library().label, session_id, outcome, notes=notes)
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=session_id, change="labelled")
         out = entry.to_json()
         out.pop("path", None)
         return out
@@ -393,6 +418,7 @@ class Studio:
         if start_s is not None and end_s is not None and end_s <= start_s:
             raise BadRequest("trim needs start_s < end_s")
         entry = _sessions_call(self.library().trim, session_id, start_s=start_s, end_s=end_s)
+        self.events.emit(StudioEvent.SESSIONS_CHANGED, id=session_id, change="trimmed")
         out = entry.to_json()
         out.pop("path", None)
         return out
@@ -415,7 +441,9 @@ class Studio:
         from server.studio.models import training_job
 
         kind, title, fn = training_job(self.data_root, request, self.list_sessions)
-        return self.jobs.start(kind, title, fn)
+        job = self.jobs.start(kind, title, fn)
+        self.events.emit(StudioEvent.JOB_STARTED, id=job.id, kind=job.kind)
+        return job
 
     def cancel_job(self, client: int | None, job_id: str) -> Job:
         """Ask a job to stop."""

@@ -1,18 +1,21 @@
 """The studio's REST API against a studio on the kinematic fake rig: every endpoint, 4xx on bad
-input, ids that try to leave their folder, the access token, and a schemathesis fuzz pass."""
+input, ids that try to leave their folder, the access token, the published schema, and a
+schemathesis pass against a running studio with a token."""
 
 from __future__ import annotations
 
 import json
+import re
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
-from server.studio import BadRequest, Studio, StudioConfig, start_studio
+from server.studio import BadRequest, RunningStudio, Studio, StudioConfig, start_studio
 from server.studio.api import create_app
 from server.studio.ids import check_id
 
@@ -193,34 +196,105 @@ def test_non_loopback_needs_a_token(tmp_path: Path) -> None:
     assert main(["serve", "--data", str(tmp_path), "--rig", "fake", "--host", "0.0.0.0"]) == 2
 
 
+def test_openapi_documents_every_answer_with_a_model(client: TestClient) -> None:
+    """Each operation's success has a schema (a JSON model, the MCAP file, or the event stream)
+    and each of its 4xx answers is an ErrorBody, a rejected request (422) included."""
+    spec = client.get("/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    assert schemas["ErrorBody"]["required"] == ["detail"]
+    n_ops = 0
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            n_ops += 1
+            ok = [code for code in op["responses"] if code.startswith("2")]
+            assert len(ok) == 1, f"{method} {path}"
+            content = op["responses"][ok[0]]["content"]
+            (media_type,) = content
+            schema = content[media_type]["schema"]
+            if media_type == "application/json":
+                assert "$ref" in schema, f"{method} {path} returns no model"
+            else:
+                assert media_type in ("application/octet-stream", "text/event-stream")
+            errors = {c: r for c, r in op["responses"].items() if c.startswith("4")}
+            has_input = bool(op.get("parameters") or op.get("requestBody"))
+            assert ("422" in errors) == has_input, f"{method} {path}"
+            if method != "get":
+                assert "401" in errors, f"{method} {path}"
+                assert op["security"] == [{"HTTPBearer": []}, {"APIKeyHeader": []}]
+            for code, response in errors.items():
+                ref = response["content"]["application/json"]["schema"]["$ref"]
+                assert ref == "#/components/schemas/ErrorBody", f"{method} {path} {code}"
+    assert n_ops == 21
+    r = client.post("/api/scans", json={"strategy": "E"})
+    assert r.status_code == 422 and set(r.json()) == {"detail"}
+    assert "strategy" in r.json()["detail"]
+
+
+def test_event_stream_events_match_the_published_schema(client: TestClient) -> None:
+    import jsonschema_rs
+
+    spec = client.get("/openapi.json").json()
+    stream = spec["paths"]["/api/events"]["get"]["responses"]["200"]["content"]
+    event_schema = stream["text/event-stream"]["schema"]
+    assert event_schema["properties"]["data"]["contentMediaType"] == "application/json"
+    live = jsonschema_rs.validator_for(
+        {**spec["components"]["schemas"]["LiveState"], "$defs": spec["components"]["schemas"]}
+    )
+    r = client.get("/api/events", params={"limit": 3, "rate_hz": 20})
+    blocks = [b for b in r.text.split("\n\n") if b.strip()]
+    assert len(blocks) == 3
+    for block in blocks:
+        fields = dict(line.split(": ", 1) for line in block.splitlines())
+        assert fields["event"] == "live"
+        live.validate(json.loads(fields["data"]))
+    r = client.get("/api/events", params={"rate_hz": 0})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/json"
+    assert "rate_hz" in r.json()["detail"]
+
+
+@pytest.fixture(scope="module")
+def guarded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningStudio]:
+    """A running studio (both servers) with an access token and two sessions to work on."""
+    rs = start_studio(
+        StudioConfig(data_root=tmp_path_factory.mktemp("guarded"), rig="fake", token=TOKEN),
+        port=8480,
+        api_port=8490,
+    )
+    try:
+        _record_demo(rs.studio)
+        _record_demo(rs.studio, outcome="bad")
+        yield rs
+    finally:
+        rs.stop()
+
+
 @pytest.mark.slow
-def test_schemathesis_fuzz_finds_no_server_error(studio: Studio, demo_id: str) -> None:
-    import schemathesis
-    from hypothesis import HealthCheck, settings
-    from schemathesis.checks import not_a_server_error
-
-    app = create_app(studio)
-    schema: Any = schemathesis.openapi.from_asgi("/openapi.json", app)
-    schema = schema.exclude(path="/api/events")  # an endless stream by design
-    failures: list[str] = []
-    n_cases = 0
-    result: Any
-    for result in schema.get_all_operations():
-        operation = result.ok()
-
-        @settings(
-            max_examples=12, deadline=None, database=None, suppress_health_check=list(HealthCheck)
-        )
-        def check(case: schemathesis.Case) -> None:
-            nonlocal n_cases
-            n_cases += 1
-            response = case.call()
-            if response.status_code >= 500:
-                failures.append(f"{case.method} {case.formatted_path}: {response.status_code}")
-            case.validate_response(response, checks=[not_a_server_error])
-
-        from hypothesis import given
-
-        given(operation.as_strategy())(check)()
-    assert not failures
-    assert n_cases > 100
+def test_schemathesis_finds_no_server_error_and_no_schema_violation(
+    guarded: RunningStudio, tmp_path: Path
+) -> None:
+    """The schemathesis CLI against the running studio, with its token: every answer is below
+    500, has a documented status and matches its published schema. /api/events is left out:
+    an endless stream by design (its events are checked against the schema above)."""
+    cli = Path(sys.executable).with_name("schemathesis")
+    command = [
+        str(cli),
+        "run",
+        f"{guarded.api_url}/openapi.json",
+        "-H",
+        f"Authorization: Bearer {TOKEN}",
+        "--checks",
+        "not_a_server_error,response_schema_conformance,status_code_conformance",
+        "--exclude-path",
+        "/api/events",
+        "--max-examples",
+        "10",
+        "--workers",
+        "1",
+    ]
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out[-6000:]
+    counts = re.search(r"(\d+) generated, (\d+) passed", out)
+    assert counts is not None, out[-3000:]
+    assert int(counts[1]) > 100 and counts[1] == counts[2], out[-3000:]
+    assert guarded.studio.loop.running  # the fuzzing did not take the studio down

@@ -7,13 +7,10 @@ the scene and to every browser at up to 20 Hz; the sim thread never waits for a 
 
 from __future__ import annotations
 
-import functools
 import logging
 import threading
 import time
-import traceback
-from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import viser
@@ -23,37 +20,9 @@ from server.studio.studio import Studio
 from server.studio.ui.scene import StudioScene
 
 log = logging.getLogger(__name__)
-F = TypeVar("F", bound=Callable[..., Any])
 
 UI_RATE_HZ = 20.0
 PLOT_EVERY = 2  # plots at 10 Hz
-
-
-def notify_errors(client: viser.ClientHandle) -> Callable[[F], F]:
-    """Decorator for GUI callbacks: studio errors become a notification in plain words."""
-
-    def wrap(fn: F) -> F:
-        @functools.wraps(fn)
-        def inner(*args: Any, **kwargs: Any) -> Any:
-            try:
-                return fn(*args, **kwargs)
-            except StudioError as exc:
-                client.add_notification(
-                    "Cannot do that", str(exc), color="red", auto_close_seconds=8.0
-                )
-            except Exception as exc:  # never a dead UI: tell the person, log the trace
-                traceback.print_exc()
-                client.add_notification(
-                    "Something went wrong",
-                    f"{type(exc).__name__}: {exc}",
-                    color="red",
-                    auto_close_seconds=10.0,
-                )
-            return None
-
-        return inner  # type: ignore[return-value]
-
-    return wrap
 
 
 class StudioUI:
@@ -82,13 +51,12 @@ class StudioUI:
         self._thread: threading.Thread | None = None
         self._generation = -1
         self.frames_sent = 0
-        self.train_job_id = ""
         self._trail_drawn = 0
         self.plan_drawn = -1
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         studio.access.on_change(self._control_changed)
-        studio.on_notify(self._broadcast_notification)
+        self._unsubscribe = studio.on_notify(self._broadcast_notification)
 
     @property
     def port(self) -> int:
@@ -103,6 +71,7 @@ class StudioUI:
     def stop(self) -> None:
         """Stop the UI thread and the viser server."""
         self._stop.set()
+        self._unsubscribe()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self.server.stop()
@@ -139,16 +108,10 @@ class StudioUI:
     def _broadcast_notification(self, title: str, body: str, level: str) -> None:
         color = {"error": "red", "warning": "yellow"}.get(level, "blue")
         for panels in self._all_panels():
-            panels.client.add_notification(title, body, color=color, auto_close_seconds=6.0)
-
-    def refresh_libraries(self) -> None:
-        """Every browser reloads its session list (after keep, label, delete...)."""
-        for panels in self._all_panels():
-            panels.library.refresh()
-
-    def set_train_job(self, job_id: str) -> None:
-        """Every browser follows this training job."""
-        self.train_job_id = job_id
+            try:
+                panels.client.add_notification(title, body, color=color, auto_close_seconds=6.0)
+            except Exception:  # a browser that is leaving must not keep the others uninformed
+                log.exception("could not notify browser %s", panels.cid)
 
     def _all_panels(self) -> list[Any]:
         with self._lock:

@@ -9,10 +9,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
+from server.errors import ServerError
+from server.studio.events import StudioEvent
 from server.studio.ui.us_view import overlay_mask, set_value
 
 if TYPE_CHECKING:
-    from server.studio.ui.panels import ClientPanels
+    from server.studio.ui.context import TabContext
 
 NONE = "(none)"
 
@@ -20,12 +22,13 @@ NONE = "(none)"
 class LibraryTab:
     """Session library for one browser."""
 
-    def __init__(self, panels: ClientPanels) -> None:
-        self.p = panels
-        self.studio = panels.studio
-        gui = panels.client.gui
-        act = panels.action
-        guard = panels.guard
+    def __init__(self, ctx: TabContext) -> None:
+        self.ctx = ctx
+        self.studio = ctx.studio
+        self.client = ctx.client
+        gui = ctx.client.gui
+        act = ctx.action
+        guard = ctx.guard
         self.refresh_btn = gui.add_button("Refresh", icon=viser.Icon.REFRESH)
         self.select = gui.add_dropdown("Session", (NONE,), initial_value=NONE)
         self.info_md = gui.add_markdown("")
@@ -53,7 +56,8 @@ class LibraryTab:
         self._index = 0
         self._playing = False
         self._lock = threading.Lock()
-        self.refresh()
+        guard(self.refresh)()
+        ctx.subscribe(StudioEvent.SESSIONS_CHANGED, lambda event: self.refresh())
 
         @self.refresh_btn.on_click
         @guard
@@ -90,33 +94,29 @@ class LibraryTab:
         @self.label_good.on_click
         @guard
         def _(event: Any) -> None:
-            self.studio.label_session(self.p.cid, self.selected(), outcome="good")
-            self.p.ui.refresh_libraries()
+            self.studio.label_session(self.ctx.cid, self.selected(), outcome="good")
 
         @self.label_bad.on_click
         @guard
         def _(event: Any) -> None:
-            self.studio.label_session(self.p.cid, self.selected(), outcome="bad")
-            self.p.ui.refresh_libraries()
+            self.studio.label_session(self.ctx.cid, self.selected(), outcome="bad")
 
         @self.trim_btn.on_click
         @guard
         def _(event: Any) -> None:
             lo, hi = float(self.trim_start.value), float(self.trim_end.value)
             if lo == 0.0 and hi == 0.0:
-                self.studio.trim_session(self.p.cid, self.selected())
+                self.studio.trim_session(self.ctx.cid, self.selected())
             else:
-                self.studio.trim_session(self.p.cid, self.selected(), start_s=lo, end_s=hi)
-            self.p.ui.refresh_libraries()
+                self.studio.trim_session(self.ctx.cid, self.selected(), start_s=lo, end_s=hi)
 
         @self.delete_btn.on_click
         @guard
         def _(event: Any) -> None:
             sid = self.selected()
             self.stop_replay()
-            self.studio.delete_session(self.p.cid, sid)
-            self.p.client.add_notification("Moved to trash", sid, auto_close_seconds=4.0)
-            self.p.ui.refresh_libraries()
+            self.studio.delete_session(self.ctx.cid, sid)
+            self.client.add_notification("Moved to trash", sid, auto_close_seconds=4.0)
 
         @self.restore_btn.on_click
         @guard
@@ -124,8 +124,7 @@ class LibraryTab:
             sid = self.trash.value
             if sid == NONE:
                 return
-            self.studio.restore_session(self.p.cid, sid)
-            self.p.ui.refresh_libraries()
+            self.studio.restore_session(self.ctx.cid, sid)
 
     # ---- listing -----------------------------------------------------------------------------
     def selected(self) -> str:
@@ -143,7 +142,7 @@ class LibraryTab:
             self.sessions = self.studio.list_sessions()
             trash = [s["id"] for s in self.studio.list_sessions(trash=True)]
             problems = self.studio.session_problems()
-        except Exception as exc:
+        except ServerError as exc:
             self.info_md.content = f"Cannot list sessions: {exc}"
             return
         ids = tuple(s["id"] for s in self.sessions) or (NONE,)
@@ -153,7 +152,7 @@ class LibraryTab:
         self.trash.options = tuple(trash) or (NONE,)
         self._show_info()
         if problems:
-            self.p.client.add_notification(
+            self.client.add_notification(
                 "Some session files were skipped",
                 "\n".join(problems[:3]),
                 color="yellow",
@@ -166,7 +165,7 @@ class LibraryTab:
         if entry is None:
             self.info_md.content = f"{len(self.sessions)} sessions. Record one in the Record tab."
             return
-        url = f"{self.p.ui.api_url}/api/sessions/{sid}/download"
+        url = f"{self.ctx.api_url}/api/sessions/{sid}/download"
         self.info_md.content = (
             f"{len(self.sessions)} sessions\n\n"
             f"**{sid}** — {entry['kind']} · {entry['source']} · **{entry['outcome']}**  \n"
@@ -195,11 +194,11 @@ class LibraryTab:
         with self._lock:
             self._replay = arrays
             if self._ghost is None:
-                root = self.p.client.scene.add_frame(
+                root = self.client.scene.add_frame(
                     "/replay", show_axes=False, wxyz=wxyz_from_matrix(np.diag([-1.0, -1.0, 1.0]))
                 )
                 urdf = ViserUrdf(
-                    self.p.client,
+                    self.client,
                     load_ur3_model(),
                     root_node_name="/replay",
                     mesh_color_override=(0.3, 0.6, 1.0, 0.45),
@@ -209,7 +208,7 @@ class LibraryTab:
         ok = np.all(np.isfinite(pts), axis=1)
         if ok.sum() >= 2:
             segs = np.stack([pts[ok][:-1], pts[ok][1:]], axis=1)
-            self.p.client.scene.add_line_segments(
+            self.client.scene.add_line_segments(
                 "/replay_path", segs, (40, 90, 255), thickness=0.002
             )
         duration = float(arrays.t_s[-1] - arrays.t_s[0])
@@ -217,7 +216,7 @@ class LibraryTab:
         set_value(self.timeline, 0.0)
         for h in (self.timeline, self.play_btn, self.live_btn):
             h.disabled = False
-        self.p.replaying = True
+        self.ctx.live.held = True
         self._playing = True
         self._render(0)
 
@@ -230,11 +229,11 @@ class LibraryTab:
             ghost[1].remove()
             ghost[0].remove()
             try:
-                self.p.client.scene.remove_by_name("/replay_path")
+                self.client.scene.remove_by_name("/replay_path")
             except Exception:
                 pass
         self._playing = False
-        self.p.replaying = False
+        self.ctx.live.held = False
         for h in (self.timeline, self.play_btn, self.live_btn):
             h.disabled = True
 
@@ -251,12 +250,12 @@ class LibraryTab:
             self._ghost[1].update_cfg(a.joint_positions[i])
         if a.ultrasound is not None:
             mask = a.liver_mask[i] if a.liver_mask is not None else None
-            self.p.us_image.image = overlay_mask(a.ultrasound[i], mask)
+            self.ctx.live.show_image(overlay_mask(a.ultrasound[i], mask))
         lo = max(0, i - 200)
         t = a.t_s[lo : i + 1] - a.t_s[0]
         f = np.nan_to_num(a.wrench_filtered[lo : i + 1, 2])
         if t.size >= 2:
-            self.p.force_plot.data = (t, f)
+            self.ctx.live.show_force(t, f)
         phase = a.scan_phase[i] if a.scan_phase.size else np.nan
         self.info_md.content = (
             self.info_md.content.split("\n\n**Replay")[0]

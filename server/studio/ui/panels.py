@@ -1,5 +1,9 @@
 """One browser's panels: control, emergency stop, live ultrasound and force, and the Record,
-Library, Train and Scan tabs. Watchers get the same panels with every action disabled."""
+Library, Train and Scan tabs. Watchers get the same panels with every action disabled.
+
+Each tab gets a `TabContext` (the studio, this browser, the live view), not the panels: tabs
+hear of each other's changes through studio events.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
+from server.studio.ui.context import LiveView, TabContext
 from server.studio.ui.library import LibraryTab
+from server.studio.ui.notify import notify_errors
 from server.studio.ui.record import RecordTab
 from server.studio.ui.scan import ScanTab
 from server.studio.ui.train import TrainTab
@@ -31,8 +37,6 @@ class ClientPanels:
     """
 
     def __init__(self, ui: StudioUI, client: viser.ClientHandle) -> None:
-        from server.studio.ui.app import notify_errors
-
         self.ui = ui
         self.studio = ui.studio
         self.client = client
@@ -41,7 +45,6 @@ class ClientPanels:
         self.actions: list[Any] = []  # inputs a watcher may not use
         self._force_t: list[float] = []
         self._force_f: list[float] = []
-        self.replaying = False
         gui = client.gui
         self.control_md = gui.add_markdown("**Control:** …")
         self.token_in = gui.add_text(
@@ -70,15 +73,17 @@ class ClientPanels:
         self.live_panel.dock_left()
         self.live_panel.set_width(330)
         gui.main_panel.dock_right()
+        self.live = LiveView(self.us_image, self.force_plot)
+        self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Record", viser.Icon.HAND_FINGER):
-            self.record = RecordTab(self)
+            self.record = RecordTab(self.ctx)
         with tabs.add_tab("Library", viser.Icon.BOOKS):
-            self.library = LibraryTab(self)
+            self.library = LibraryTab(self.ctx)
         with tabs.add_tab("Train", viser.Icon.BRAIN):
-            self.train = TrainTab(self)
+            self.train = TrainTab(self.ctx)
         with tabs.add_tab("Scan", viser.Icon.PLAYER_PLAY):
-            self.scan = ScanTab(self)
+            self.scan = ScanTab(self.ctx)
         self._last_live = ""
 
         @self.take_btn.on_click
@@ -140,10 +145,10 @@ class ClientPanels:
         while self._force_t and self._force_t[0] < obs.t_s - FORCE_WINDOW_S:
             self._force_t.pop(0)
             self._force_f.pop(0)
-        if not self.replaying:
-            self.us_image.image = overlay_mask(np.asarray(obs.ultrasound), mask)
+        if not self.live.held:
+            self.live.show_image(overlay_mask(np.asarray(obs.ultrasound), mask))
             if plots and len(self._force_t) >= 2:
-                self.force_plot.data = (np.array(self._force_t), np.array(self._force_f))
+                self.live.show_force(np.array(self._force_t), np.array(self._force_f))
         live = self._live_text(snap, force)
         if live != self._last_live:
             self.live_md.content = live
@@ -166,7 +171,8 @@ class ClientPanels:
         )
 
     def close(self) -> None:
-        """The browser left."""
+        """The browser left: its event subscriptions end with it."""
+        self.ctx.close()
         self.record.stop_gizmo(local_only=True)
         self.library.close()
 

@@ -10,10 +10,11 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from server.studio.ui.notify import show_error
 from server.studio.ui.scene import wxyz_from_matrix
 
 if TYPE_CHECKING:
-    from server.studio.ui.panels import ClientPanels
+    from server.studio.ui.context import TabContext
 
 GIZMO_SCALE = 0.12
 FOLLOW_AFTER_S = 1.0  # after a drag ends the gizmo snaps back to the probe
@@ -22,12 +23,13 @@ FOLLOW_AFTER_S = 1.0  # after a drag ends the gizmo snaps back to the probe
 class RecordTab:
     """Kinesthetic recording for one browser."""
 
-    def __init__(self, panels: ClientPanels) -> None:
-        self.p = panels
-        self.studio = panels.studio
-        gui = panels.client.gui
-        act = panels.action
-        guard = panels.guard
+    def __init__(self, ctx: TabContext) -> None:
+        self.ctx = ctx
+        self.studio = ctx.studio
+        self.client = ctx.client
+        gui = ctx.client.gui
+        act = ctx.action
+        guard = ctx.guard
         gui.add_markdown(
             "Drag the gizmo at the probe to guide the arm by hand; admittance "
             "holds the contact force."
@@ -56,11 +58,11 @@ class RecordTab:
             if event.client is None:  # set by the studio itself (control lost, e-stop)
                 return
             if self.guide_cb.value:
-                self.studio.start_guiding(self.p.cid, hold_contact=self.hold_cb.value)
+                self.studio.start_guiding(self.ctx.cid, hold_contact=self.hold_cb.value)
                 self._show_gizmo()
             else:
                 self.stop_gizmo()
-                self.studio.stop_guiding(self.p.cid)
+                self.studio.stop_guiding(self.ctx.cid)
 
         @self.hold_cb.on_update
         @guard
@@ -72,19 +74,19 @@ class RecordTab:
         @guard
         def _(event: Any) -> None:
             self.stop_gizmo()
-            self.studio.home(self.p.cid)
+            self.studio.home(self.ctx.cid)
 
         @self.record_btn.on_click
         @guard
         def _(event: Any) -> None:
-            sid = self.studio.start_recording(self.p.cid, notes=self.notes.value)
-            self.p.client.add_notification("Recording", sid, auto_close_seconds=3.0)
+            sid = self.studio.start_recording(self.ctx.cid, notes=self.notes.value)
+            self.client.add_notification("Recording", sid, auto_close_seconds=3.0)
 
         @self.stop_btn.on_click
         @guard
         def _(event: Any) -> None:
-            ticks = self.studio.stop_recording(self.p.cid)
-            self.p.client.add_notification(
+            ticks = self.studio.stop_recording(self.ctx.cid)
+            self.client.add_notification(
                 "Stopped",
                 f"{ticks} ticks ({ticks / 20:.1f} s): keep or discard the take",
                 auto_close_seconds=4.0,
@@ -94,21 +96,20 @@ class RecordTab:
         @guard
         def _(event: Any) -> None:
             kept = self.studio.keep_recording(
-                self.p.cid, outcome=self.outcome.value, notes=self.notes.value
+                self.ctx.cid, outcome=self.outcome.value, notes=self.notes.value
             )
-            self.p.client.add_notification(
+            self.client.add_notification(
                 "Kept",
                 f"{kept['id']} ({kept['ticks']} ticks, {kept['outcome']})",
                 color="green",
                 auto_close_seconds=5.0,
             )
-            self.p.ui.refresh_libraries()
 
         @self.discard_btn.on_click
         @guard
         def _(event: Any) -> None:
-            self.studio.discard_recording(self.p.cid)
-            self.p.client.add_notification(
+            self.studio.discard_recording(self.ctx.cid)
+            self.client.add_notification(
                 "Discarded", "the take was deleted", auto_close_seconds=3.0
             )
 
@@ -121,7 +122,7 @@ class RecordTab:
         with self._lock:
             if self._gizmo is not None:
                 return
-            gizmo = self.p.client.scene.add_transform_controls(
+            gizmo = self.client.scene.add_transform_controls(
                 "/guide_gizmo",
                 scale=GIZMO_SCALE,
                 line_width=3.0,
@@ -140,11 +141,9 @@ class RecordTab:
                 T_target = np.eye(4)
                 T_target[:3, :3] = R
                 T_target[:3, 3] = np.asarray(gizmo.position)
-                self.studio.set_guide_target(self.p.cid, T_target)
+                self.studio.set_guide_target(self.ctx.cid, T_target)
             except Exception as exc:
-                self.p.client.add_notification(
-                    "Cannot guide", str(exc), color="red", auto_close_seconds=5.0
-                )
+                show_error(self.client, exc, title="Cannot guide")
             if event.phase == "end":
                 self._dragging = False
                 self._drag_end_s = time.time()

@@ -11,10 +11,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
+from server.studio.events import StudioEvent
 from server.studio.scans import TRUTH_MASKS, ScanOptions
 
 if TYPE_CHECKING:
-    from server.studio.ui.panels import ClientPanels
+    from server.studio.ui.context import TabContext
 
 NEWEST = "newest"
 SEG_OF_MODEL = "the model's (or newest)"
@@ -34,12 +35,13 @@ STAGE_NAMES = {
 class ScanTab:
     """Autonomous scans for one browser."""
 
-    def __init__(self, panels: ClientPanels) -> None:
-        self.p = panels
-        self.studio = panels.studio
-        gui = panels.client.gui
-        act = panels.action
-        guard = panels.guard
+    def __init__(self, ctx: TabContext) -> None:
+        self.ctx = ctx
+        self.studio = ctx.studio
+        self.client = ctx.client
+        gui = ctx.client.gui
+        act = ctx.action
+        guard = ctx.guard
         self.model = act(gui.add_dropdown("Model", (NEWEST,), initial_value=NEWEST))
         self.placement = act(gui.add_dropdown("Placement", ("A", "B", "custom"), initial_value="A"))
         self.custom = act(gui.add_text("Custom x_m,y_m,yaw_deg", initial_value="-0.10,0.32,8"))
@@ -76,7 +78,8 @@ class ScanTab:
         self.result_md = gui.add_markdown("")
         self._last_stage = ""
         self._last_result = ""
-        self.refresh_models()
+        guard(self.refresh_models)()
+        ctx.subscribe(StudioEvent.MODELS_CHANGED, lambda event: self.refresh_models())
 
         @self.start_btn.on_click
         @guard
@@ -93,20 +96,17 @@ class ScanTab:
                 breathing_mm=float(self.breathing.value),
                 seg_model=seg,
             )
-            rec = self.studio.start_scan(self.p.cid, opts)
-            self.p.client.add_notification("Scan started", rec["id"], auto_close_seconds=3.0)
+            rec = self.studio.start_scan(self.ctx.cid, opts)
+            self.client.add_notification("Scan started", rec["id"], auto_close_seconds=3.0)
 
         @self.stop_btn.on_click
         @guard
         def _(event: Any) -> None:
-            self.studio.stop_scan(self.p.cid)
+            self.studio.stop_scan(self.ctx.cid)
 
     def refresh_models(self) -> None:
         """Reload the model lists (enBIP models; segmentation models)."""
-        try:
-            models = self.studio.list_models()
-        except Exception:
-            models = []
+        models = self.studio.list_models()
         ids = [m["id"] for m in models if m["kind"] == "enbip"]
         current = self.model.value
         self.model.options = (NEWEST, *ids)
@@ -162,14 +162,13 @@ class ScanTab:
             return
         report = rec.get("report") or {}
         body = json.dumps(report, indent=1)[:3000]
-        url = f"{self.p.ui.api_url}/api/scans/{scan_id}"
+        url = f"{self.ctx.api_url}/api/scans/{scan_id}"
         session = PurePath(str(report.get("session") or "")).name.removesuffix(".mcap")
         replay = f"replay it from the Library (session {session})" if session else "not recorded"
         self.result_md.content = (
             f"**Outcome:** {rec.get('outcome')} — {rec.get('message', '')}  \n"
             f"[scan report JSON]({url}) · {replay}\n\n```json\n{body}\n```"
         )
-        self.p.library.refresh()
 
 
 def _nan(value: Any) -> float:

@@ -9,10 +9,13 @@ import numpy as np
 import viser
 
 from learner.system_state import SYSTEM_STATE_NAMES
+from server.studio.errors import NotFound
+from server.studio.events import Event, StudioEvent
+from server.studio.studio import TRAINING_KINDS
 from server.studio.ui.us_view import set_value
 
 if TYPE_CHECKING:
-    from server.studio.ui.panels import ClientPanels
+    from server.studio.ui.context import TabContext
 
 
 # y = [xi, p, zeta] (Sec. 2.2.1)
@@ -22,12 +25,13 @@ DIMENSIONS = SYSTEM_STATE_NAMES
 class TrainTab:
     """Training for one browser."""
 
-    def __init__(self, panels: ClientPanels) -> None:
-        self.p = panels
-        self.studio = panels.studio
-        gui = panels.client.gui
-        act = panels.action
-        guard = panels.guard
+    def __init__(self, ctx: TabContext) -> None:
+        self.ctx = ctx
+        self.studio = ctx.studio
+        self.client = ctx.client
+        gui = ctx.client.gui
+        act = ctx.action
+        guard = ctx.guard
         self.kind = act(gui.add_dropdown("Model", ("enbip", "seg"), initial_value="enbip"))
         self.sessions_in = act(
             gui.add_text(
@@ -67,7 +71,10 @@ class TrainTab:
         self._last = ""
         self._fit: dict[str, Any] | None = None
 
+        ctx.subscribe(StudioEvent.JOB_STARTED, self._follow)
+
         @self.dim.on_update
+        @guard
         def _(event: Any) -> None:
             if self._fit is not None:
                 self._plot_fit({"fit_plot": self._fit})
@@ -83,24 +90,28 @@ class TrainTab:
                 "seg_model": self.seg_model.value,
                 "epochs": int(self.epochs.value),
             }
-            job = self.studio.train(self.p.cid, request)
+            job = self.studio.train(self.ctx.cid, request)
             self.job_id = job.id
-            self.p.ui.set_train_job(job.id)
 
         @self.cancel_btn.on_click
         @guard
         def _(event: Any) -> None:
             if self.job_id:
-                self.studio.cancel_job(self.p.cid, self.job_id)
+                self.studio.cancel_job(self.ctx.cid, self.job_id)
+
+    def _follow(self, event: Event) -> None:
+        """Every browser follows the newest training job, whoever started it."""
+        if event.data.get("kind") in TRAINING_KINDS:
+            self.job_id = str(event.data["id"])
 
     def update(self) -> None:
         """Show the newest job's progress (UI thread)."""
-        job_id = self.p.ui.train_job_id or self.job_id
+        job_id = self.job_id
         if not job_id:
             return
         try:
             job = self.studio.jobs.get(job_id)
-        except Exception:
+        except NotFound:
             return
         d = job.to_dict()
         text = f"**{d['title']}** — {d['state']} {100 * d['progress']:.0f} % {d['message']}"
@@ -117,7 +128,6 @@ class TrainTab:
         set_value(self.progress, 100.0 * d["progress"])
         if d["state"] == "done" and isinstance(result, dict):
             self._plot_fit(result)
-            self.p.scan.refresh_models()
 
     def _plot_fit(self, result: dict[str, Any]) -> None:
         """Demo mean ±3σ of one dimension, when the trainer returns it (paper Fig. 7)."""
