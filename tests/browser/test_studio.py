@@ -105,6 +105,8 @@ def test_record_a_demo_by_dragging_and_find_it_in_the_library(open_page: Any, ru
         what="contact",
     )
     T = studio.latest().obs.T_base_probe.copy()
+    page.get_by_role("button", name="Stop", exact=True).click(force=True)  # nothing to stop
+    page.get_by_text("nothing is recording: press Record first").first.wait_for(timeout=10_000)
     page.get_by_role("button", name="Record").click(force=True)
     _wait(lambda: studio.take.state == "recording", what="recording")
     for _attempt in range(3):  # a drag that misses the arrow in a slow software render retries
@@ -129,6 +131,8 @@ def test_record_a_demo_by_dragging_and_find_it_in_the_library(open_page: Any, ru
     assert sessions[0]["ticks"] >= 40
     page.get_by_role("tab", name="Library").click(force=True)
     page.get_by_text(sessions[0]["id"]).first.wait_for(timeout=10_000)
+    studio.label_session(None, sessions[0]["id"], outcome="bad")  # not through this browser
+    _wait(lambda: "**bad**" in panels.library.info_md.content, what="the Library to refresh")
     page.get_by_role("button", name="Replay").click(force=True)
     page.get_by_text("Replay t =").first.wait_for(timeout=20_000)  # the timeline plays
     page.wait_for_timeout(1500)
@@ -136,9 +140,11 @@ def test_record_a_demo_by_dragging_and_find_it_in_the_library(open_page: Any, ru
 
 
 def test_a_second_browser_is_read_only(open_page: Any, running: Any) -> None:
-    first = open_page()
-    second = open_page()
     studio = running.studio
+    first = open_page()
+    one_browser = studio.events.subscriber_count()
+    second = open_page()
+    assert studio.events.subscriber_count() - one_browser >= 3  # its tabs listen to the studio
     assert studio.access.holder == first.client_id
     second.get_by_text("you are watching (read-only)").wait_for(timeout=10_000)
     first.get_by_text("you hold control").wait_for(timeout=10_000)
@@ -156,6 +162,9 @@ def test_a_second_browser_is_read_only(open_page: Any, running: Any) -> None:
     expect(second.get_by_role("button", name="Record", exact=True)).to_be_enabled(timeout=10_000)
     expect(first.get_by_role("button", name="Record", exact=True)).to_be_disabled(timeout=10_000)
     first.get_by_text("you are watching (read-only)").wait_for(timeout=10_000)
+    second.context.close()
+    _wait(lambda: second.client_id not in running.ui.panels, what="the second browser to leave")
+    assert studio.events.subscriber_count() == one_browser  # its subscriptions left with it
 
 
 def test_emergency_stop_stops_the_arm(open_page: Any, running: Any) -> None:

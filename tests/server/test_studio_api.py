@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -275,7 +276,9 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(
     """The schemathesis CLI against the running studio, with its token: every answer is below
     500, has a documented status and matches its published schema. /api/events is left out:
     an endless stream by design (its events are checked against the schema above)."""
-    cli = Path(sys.executable).with_name("schemathesis")
+    cli = Path(sys.executable).with_name("schemathesis")  # the venv's, beside its python
+    if not cli.exists():
+        cli = Path(shutil.which("schemathesis") or "schemathesis")
     command = [
         str(cli),
         "run",
