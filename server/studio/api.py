@@ -1,9 +1,12 @@
 """The studio's REST API (FastAPI; OpenAPI at /docs) and the dashboard page in `web/`.
 
-Every route calls the same `server.studio.Studio` methods as the browser panels. Ids in paths
-are validated (no path traversal); bad input gets a 4xx with a message, never a 5xx. When the
+Every route calls the same `server.studio.Studio` methods as the browser panels and declares
+what it answers (`server.studio.api_types`): a response model, and an `ErrorBody {detail}` for
+each of its 4xx. Ids in paths are validated (no path traversal); bad input gets a 4xx with a
+message, never a 5xx; the server error tree maps to statuses in `STATUS_OF_ERROR`. When the
 studio has an access token, every mutating call needs it (`Authorization: Bearer <token>` or
-`X-LiverScan-Token: <token>`); reading is open to watchers.
+`X-LiverScan-Token: <token>`, the two security schemes of the schema); reading is open to
+watchers.
 """
 
 from __future__ import annotations
@@ -22,7 +25,11 @@ from fastapi.staticfiles import StaticFiles
 
 from server.errors import Cancelled, InvalidSession
 from server.studio.api_types import (
-    ErrorBody,
+    ERROR_MEANING,
+    LIVE_EVENT_SCHEMA,
+    READ_ERRORS,
+    READ_ONE_ERRORS,
+    SESSION_WRITE_ERRORS,
     Health,
     JobList,
     JobView,
@@ -39,6 +46,7 @@ from server.studio.api_types import (
     TrainRequest,
     TrashState,
     TrimRequest,
+    error_responses,
 )
 from server.studio.errors import (
     BadRequest,
@@ -71,25 +79,6 @@ STATUS_OF_ERROR: tuple[tuple[type[Exception], int], ...] = (
     (Unavailable, 409),
     (Cancelled, 409),
 )
-ERROR_MEANING = {
-    400: "bad input (the message names it)",
-    401: "the studio needs its access token for changes",
-    404: "no such session, job or scan",
-    409: "does not fit the studio's state now (a scan runs, no model yet)",
-    422: "the request does not match this schema (the message names the field)",
-}
-
-
-def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI `responses` for these error statuses, each an `ErrorBody`."""
-    return {c: {"model": ErrorBody, "description": ERROR_MEANING[c]} for c in codes}
-
-
-READ_ERRORS = _errors(422)
-READ_ONE_ERRORS = _errors(404, 422)
-SESSION_WRITE_ERRORS = _errors(400, 401, 404, 409, 422)
-
-
 # The two ways to send the access token, as OpenAPI security schemes (not parameters).
 _bearer = HTTPBearer(auto_error=False, description="the studio's access token")
 _token_header = APIKeyHeader(
@@ -97,22 +86,6 @@ _token_header = APIKeyHeader(
 )
 BearerToken = Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
 HeaderToken = Annotated[str | None, Security(_token_header)]
-
-
-# One server-sent event of /api/events (Open API 3.1: the schema of a stream describes each
-# event; its `data` is a LiveState as JSON).
-LIVE_EVENT_SCHEMA = {
-    "type": "object",
-    "required": ["event", "data"],
-    "properties": {
-        "event": {"const": "live"},
-        "data": {
-            "type": "string",
-            "contentMediaType": "application/json",
-            "contentSchema": {"$ref": "#/components/schemas/LiveState"},
-        },
-    },
-}
 
 
 class EventStream(StreamingResponse):
@@ -233,7 +206,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
 
         return EventStream(stream(), headers={"Cache-Control": "no-cache"})
 
-    @app.post("/api/stop", tags=["studio"], dependencies=write, responses=_errors(401))
+    @app.post("/api/stop", tags=["studio"], dependencies=write, responses=error_responses(401))
     def emergency_stop() -> Stopped:
         """Emergency stop: scan and guidance end, the arm holds its pose."""
         studio.emergency_stop(None)
@@ -252,7 +225,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         "/api/sessions/{session_id}",
         tags=["sessions"],
         response_model=SessionSummary,
-        responses=_errors(400, 404, 422),
+        responses=error_responses(400, 404, 422),
     )
     def get_session(session_id: SessionId) -> dict[str, Any]:
         """One session's metadata."""
@@ -332,7 +305,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         tags=["models"],
         dependencies=write,
         response_model=JobView,
-        responses=_errors(400, 401, 409, 422),
+        responses=error_responses(400, 401, 409, 422),
         status_code=202,
     )
     def train(body: TrainRequest) -> dict[str, Any]:
@@ -355,7 +328,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         tags=["jobs"],
         dependencies=write,
         response_model=JobView,
-        responses=_errors(401, 404, 422),
+        responses=error_responses(401, 404, 422),
     )
     def cancel_job(job_id: JobId) -> dict[str, Any]:
         """Ask a job to stop at its next progress report."""
@@ -375,7 +348,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         dependencies=write,
         response_model=ScanRecord,
         response_model_exclude_unset=True,
-        responses=_errors(400, 401, 409, 422),
+        responses=error_responses(400, 401, 409, 422),
         status_code=201,
     )
     def start_scan(body: ScanRequest) -> dict[str, Any]:
@@ -398,7 +371,7 @@ def create_app(studio: Studio, *, viser_url: str = "") -> FastAPI:
         dependencies=write,
         response_model=ScanStatus,
         response_model_exclude_unset=True,
-        responses=_errors(401, 409),
+        responses=error_responses(401, 409),
     )
     def stop_scan() -> dict[str, Any]:
         """Stop the running scan (the probe retracts)."""

@@ -72,8 +72,23 @@ class ErrorBody(BaseModel):
     detail: str
 
 
-# Kept for callers of the first API version.
-Message = ErrorBody
+ERROR_MEANING = {
+    400: "bad input (the message names it)",
+    401: "the studio needs its access token for changes",
+    404: "no such session, job or scan",
+    409: "does not fit the studio's state now (a scan runs, no model yet)",
+    422: "the request does not match this schema (the message names the field)",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` for these error statuses, each an `ErrorBody`."""
+    return {c: {"model": ErrorBody, "description": ERROR_MEANING[c]} for c in codes}
+
+
+READ_ERRORS = error_responses(422)
+READ_ONE_ERRORS = error_responses(404, 422)
+SESSION_WRITE_ERRORS = error_responses(400, 401, 404, 409, 422)
 
 
 # ---- studio -----------------------------------------------------------------------------------
@@ -258,3 +273,19 @@ class ScanList(BaseModel):
 
     current: ScanStatus
     scans: list[ScanRecord]
+
+
+# One server-sent event of /api/events (Open API 3.1: the schema of a stream describes each
+# event; its `data` is a LiveState as JSON).
+LIVE_EVENT_SCHEMA = {
+    "type": "object",
+    "required": ["event", "data"],
+    "properties": {
+        "event": {"const": "live"},
+        "data": {
+            "type": "string",
+            "contentMediaType": "application/json",
+            "contentSchema": {"$ref": "#/components/schemas/LiveState"},
+        },
+    },
+}

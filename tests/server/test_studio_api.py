@@ -16,7 +16,23 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from server.studio import BadRequest, RunningStudio, Studio, StudioConfig, start_studio
+from server.errors import (
+    BadArgument,
+    Cancelled,
+    Conflict,
+    InvalidSession,
+    NotFound,
+    SessionNotFound,
+    Unavailable,
+)
+from server.studio import (
+    BadRequest,
+    NotInControl,
+    RunningStudio,
+    Studio,
+    StudioConfig,
+    start_studio,
+)
 from server.studio.api import create_app
 from server.studio.ids import check_id
 
@@ -96,6 +112,34 @@ def test_bad_session_requests_are_4xx(client: TestClient, demo_id: str) -> None:
     r = client.post(f"/api/sessions/{demo_id}/trim", json={"start_s": 500.0, "end_s": 600.0})
     assert 400 <= r.status_code < 500
     assert client.post(f"/api/sessions/{demo_id}/label", json={}).status_code == 422
+
+
+@pytest.mark.parametrize(
+    ("error", "status"),
+    [
+        (BadArgument("n_basis must lie in [3, 60]"), 400),
+        (InvalidSession("x.mcap: no /probe/pose messages"), 400),
+        (NotInControl("you are watching read-only: take control first"), 403),
+        (NotFound("no job 'x'"), 404),
+        (SessionNotFound("no session 'x'"), 404),
+        (Conflict("a scan is already running: stop it first"), 409),
+        (Unavailable("no enBIP model yet: train one first"), 409),
+        (Cancelled("cancelled"), 409),
+    ],
+)
+def test_the_server_error_tree_maps_to_4xx_with_its_message(
+    client: TestClient,
+    studio: Studio,
+    monkeypatch: pytest.MonkeyPatch,
+    error: Exception,
+    status: int,
+) -> None:
+    def fail(session_id: str) -> None:
+        raise error
+
+    monkeypatch.setattr(studio, "get_session", fail)
+    r = client.get("/api/sessions/some-session")
+    assert r.status_code == status and r.json() == {"detail": str(error)}
 
 
 @pytest.mark.parametrize(
