@@ -94,11 +94,17 @@ class EventHub:
         self._queue.put(Event(StudioEvent(kind), dict(data)))
 
     def drain(self, *, timeout_s: float = 5.0) -> bool:
-        """Wait until every event emitted so far has reached its subscribers; False on timeout."""
+        """Wait until every event emitted so far has reached its subscribers; False on timeout.
+
+        Raises:
+            RuntimeError: called by a subscriber (it would wait for itself).
+        """
         done = threading.Event()
         with self._lock:
             if self._thread is None or self._closed:
                 return True
+            if threading.current_thread() is self._thread:
+                raise RuntimeError("a subscriber cannot wait for the events queued after it")
         self._queue.put(_Marker(done))
         return done.wait(timeout_s)
 

@@ -149,11 +149,13 @@ def test_hand_guiding_moves_the_probe_at_a_bounded_speed(tmp_path: Path) -> None
         target = T0.copy()
         target[:3, 3] += [0.03, 0.0, -0.02]
         s.set_guide_target(None, target)
-        positions = []
+        positions, ticks = [], []
         for _ in range(60):
             snap = s.loop.wait_after(s.latest().tick, timeout_s=1.0)  # type: ignore[union-attr]
             positions.append(snap.obs.T_base_probe[:3, 3].copy())  # type: ignore[union-attr]
-        steps = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1)
+            ticks.append(snap.tick)  # type: ignore[union-attr]
+        # per tick: a busy machine may let the loop run several ticks between two samples
+        steps = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1) / np.diff(ticks)
         assert steps.max() <= s.config.guide.speed_m_s * 0.05 * 1.5
         assert np.linalg.norm(positions[-1] - target[:3, 3]) < 2e-3
     finally:

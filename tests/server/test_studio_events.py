@@ -83,6 +83,21 @@ def test_a_raising_subscriber_is_logged_and_the_others_still_run(
     hub.close()
 
 
+def test_a_subscriber_that_waits_for_the_queue_is_refused_not_deadlocked() -> None:
+    hub = EventHub()
+    refused: list[str] = []
+
+    def waits(event: Event) -> None:
+        with pytest.raises(RuntimeError, match="cannot wait") as info:
+            hub.drain(timeout_s=1)
+        refused.append(str(info.value))
+
+    hub.subscribe(StudioEvent.MODELS_CHANGED, waits)
+    hub.emit(StudioEvent.MODELS_CHANGED)
+    assert hub.drain(timeout_s=5) and len(refused) == 1
+    hub.close()
+
+
 def test_emit_from_many_threads_delivers_every_event_once() -> None:
     hub = EventHub()
     seen = _collect(hub, StudioEvent.JOB_FINISHED)
@@ -182,6 +197,27 @@ def test_a_finished_training_job_is_a_models_changed_event(
     _wait_for(finished, 2)
     assert finished[1].data["id"] == failed.id and finished[1].data["state"] == "failed"
     assert studio.events.drain() and len(changed) == 1  # a failed job trained no model
+
+
+def test_a_finished_scan_is_a_scan_finished_and_a_sessions_changed_event(
+    studio: Studio, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import server.pipelines.scan_runner as scan_runner
+    from server.studio import ScanOptions
+
+    def run_scan(data_root: Any, **options: Any) -> dict[str, Any]:
+        return {"outcome": "completed", "session": str(Path(data_root) / "sessions/s1.mcap")}
+
+    monkeypatch.setattr(scan_runner, "run_scan", run_scan)
+    monkeypatch.setattr(scan_runner, "resolve_enbip", lambda *a, **k: "model")
+    scans = _collect(studio.events, StudioEvent.SCAN_FINISHED)
+    sessions = _collect(studio.events, StudioEvent.SESSIONS_CHANGED)
+    notices = _collect(studio.events, StudioEvent.NOTICE)
+    started = studio.start_scan(None, ScanOptions())
+    _wait_for(sessions)
+    assert scans[0].data == {"id": started["id"], "outcome": "completed", "session": "s1"}
+    assert sessions[0].data == {"id": "s1", "change": "scanned"}
+    assert notices[0].data["title"] == "Scan finished" and notices[0].data["level"] == "info"
 
 
 class _FakeClient:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
+from server.errors import ServerError
 from server.studio.events import StudioEvent
 from server.studio.scans import TRUTH_MASKS, ScanOptions
 
@@ -77,9 +78,12 @@ class ScanTab:
         )
         self.result_md = gui.add_markdown("")
         self._last_stage = ""
-        self._last_result = ""
         guard(self.refresh_models)()
         ctx.subscribe(StudioEvent.MODELS_CHANGED, lambda event: self.refresh_models())
+        ctx.subscribe(StudioEvent.SCAN_FINISHED, lambda event: self._show_result(event.data["id"]))
+        last = self.studio.scans.status()
+        if last.get("state") == "finished":  # a browser that joins later sees the last outcome
+            guard(self._show_result)(last["id"])
 
         @self.start_btn.on_click
         @guard
@@ -139,9 +143,6 @@ class ScanTab:
             self._last_stage = text
         if plots and status.get("state") == "running":
             self._plot()
-        if status.get("state") == "finished" and status.get("id") != self._last_result:
-            self._last_result = str(status.get("id"))
-            self._show_result(status["id"])
 
     def _plot(self) -> None:
         hist = list(self.studio.scans.history)
@@ -157,7 +158,7 @@ class ScanTab:
     def _show_result(self, scan_id: str) -> None:
         try:
             rec = self.studio.scans.get(scan_id)
-        except Exception as exc:
+        except ServerError as exc:
             self.result_md.content = f"Cannot read the scan report: {exc}"
             return
         report = rec.get("report") or {}
