@@ -70,3 +70,11 @@ class TqdmProgress:
 
     def __exit__(self, *exc: object) -> None:
         self._bar.close()
+
+
+def salvage_sessions(data: Path) -> None:
+    """Recover recordings cut short by a crash; verbs that record call it once as they start."""
+    from server.sessions.library import SessionLibrary
+
+    for line in SessionLibrary(data).salvage().lines():
+        print(line, file=sys.stderr)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from server.cli.common import TqdmProgress
+from server.cli.common import TqdmProgress, salvage_sessions
 from server.cli.hints import flag_hints
 from server.errors import ServerError
 from server.sessions.library import SessionLibrary, check_session
@@ -72,12 +72,6 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
 
 def _print(args: argparse.Namespace, obj: Any, text: str) -> None:
     print(json.dumps(obj) if args.json else text)
-
-
-def salvage_sessions(data: Path) -> None:
-    """Recover recordings cut short by a crash; verbs that record call it once as they start."""
-    for line in SessionLibrary(data).salvage().lines():
-        print(line, file=sys.stderr)
 
 
 GENERATE_FLAGS = {

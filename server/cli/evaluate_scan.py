@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from server.cli.demos import salvage_sessions
+    from server.cli.common import salvage_sessions
     from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans, short_report
 
     with flag_hints(FLAGS):

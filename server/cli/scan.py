@@ -58,7 +58,7 @@ SCAN_FLAGS = {
 
 
 def _run(args: argparse.Namespace) -> int:
-    from server.cli.demos import salvage_sessions
+    from server.cli.common import salvage_sessions
     from server.pipelines.scan_runner import ScanRunConfig, run_scan
 
     with flag_hints(SCAN_FLAGS):

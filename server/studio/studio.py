@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from server.dataroot import DataRoot
 from server.studio.control import AccessControl
 from server.studio.errors import BadRequest, Conflict, NotFound, StudioError, Unavailable
 from server.studio.events import EventHub, StudioEvent
@@ -80,8 +81,7 @@ class Studio:
     def __init__(self, config: StudioConfig) -> None:
         self.config = config
         self.data_root = Path(config.data_root)
-        for sub in ("sessions", "models", "scans", "reports"):
-            (self.data_root / sub).mkdir(parents=True, exist_ok=True)
+        DataRoot(self.data_root).ensure()
         self.access = AccessControl(config.token)
         self.events = EventHub()
         self.loop = SimLoop(

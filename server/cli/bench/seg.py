@@ -17,17 +17,15 @@ import torch
 from learner.seg.data import synthetic_frames
 from learner.seg.infer import (
     Segmenter,
-    SegModelError,
     build_model,
     channels_last,
-    latest_model,
     param_count,
 )
 from learner.seg.scan import selective_scan_ref
 from learner.seg.uvmunet import MambaBlock
 from server.cli.bench import timing_summary
 from server.dataroot import DataRoot
-from server.errors import InvalidArgument
+from server.errors import InvalidArgument, NotFound
 from server.pipelines.evaluate_seg import time_segmenter
 
 
@@ -56,11 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def segmenter_for(args: argparse.Namespace, arch: str) -> tuple[Segmenter, str]:
     """The newest trained model of `arch`, or an untrained one; and where it came from."""
     try:
-        path = latest_model(
-            DataRoot(args.data).models, arch="unet" if arch == "unet" else "uvmunet"
-        )
+        path = DataRoot(args.data).seg_model(arch="unet" if arch == "unet" else "uvmunet")
         return Segmenter.load(path, threads=args.threads), str(path)
-    except SegModelError:
+    except NotFound:
         options = {"base": args.unet_base} if arch == "unet" else {}
         model = channels_last(build_model(arch, options=options).eval())
         torch.set_num_threads(args.threads)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from server.cli.bench import timing_summary
+from server.dataroot import DataRoot
 from server.sessions import PART_SUFFIX, Recorder, TickSample, record, schema
 from server.sessions.library import SessionLibrary, read_info, salvage_part
 
@@ -115,7 +116,7 @@ def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
         n = len(SessionLibrary(lib_root).list().sessions)
         list_s.append(time.perf_counter() - t0)
     for _ in range(args.repeats):
-        for side in (lib_root / "sessions").glob("*.json"):
+        for side in DataRoot(lib_root).sessions.glob("*.json"):
             side.unlink()
         t0 = time.perf_counter()
         SessionLibrary(lib_root).list()
@@ -128,7 +129,7 @@ def _run(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     data = path.read_bytes()
     salvage_s, kept = [], 0
     for k in range(args.repeats):
-        part = root / "salvage" / "sessions" / f"cut{k}{PART_SUFFIX}"
+        part = DataRoot(root / "salvage").sessions / f"cut{k}{PART_SUFFIX}"
         part.parent.mkdir(parents=True, exist_ok=True)
         part.write_bytes(data[: int(len(data) * 0.9)])
         t0 = time.perf_counter()
