@@ -10,6 +10,8 @@ and held back by regularised Coulomb friction, f_t = -mu * f_n * tanh(|v_t| / v_
 k and c are shared out evenly, so `stiffness_n_per_m` is the stiffness with the whole face in
 contact (2 N/mm). A convex face touches with its centre first, so the force grows faster than
 linearly with depth until the whole face is in contact: on the phantom 14 N takes ≈11 mm.
+`pressed_depth_m` inverts the static law: the depth along the probe axis at which the probe
+presses with a given force (the standard plane and the scripted demos are defined with it).
 
 Wrench convention (the F/T reading of `learner.rig`): the force and torque the probe exerts on
 the tissue, about and in the probe frame P, so f_z > 0 when the probe presses into the body.
@@ -17,6 +19,7 @@ the tissue, about and in the probe frame P, so f_z > 0 when the probe presses in
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -124,6 +127,83 @@ class SkinContact:
             coupled_fraction=float(np.mean(depth >= cfg.coupled_depth_m)),
             in_contact=bool(touching.any()),
         )
+
+
+def static_force_z(
+    surface: SkinSurface,
+    T_base_probe: np.ndarray,
+    *,
+    config: SkinContactConfig = SkinContactConfig(),
+) -> np.ndarray:
+    """Compressive force along z_P of probes at rest at (..., 4, 4) poses; returns (...,).
+
+    The spring part of :meth:`SkinContact.evaluate` (no damping, no friction: nothing moves),
+    for many poses in one call of the surface.
+    """
+    T = np.asarray(T_base_probe, dtype=float)
+    face = probe_face_points(config)  # (P, 3)
+    R, p = T[..., :3, :3], T[..., :3, 3]
+    pts = np.einsum("...ij,kj->...ki", R, face) + p[..., None, :]  # (..., P, 3)
+    z_skin, normal = surface(pts[..., :2])
+    depth = np.maximum((z_skin - pts[..., 2]) * normal[..., 2], 0.0)  # (..., P)
+    k = config.stiffness_n_per_m / len(face)
+    force = np.einsum("...k,...ki->...i", k * depth, normal)  # (..., 3) skin on probe, base
+    return -np.einsum("...i,...i->...", force, R[..., :, 2])
+
+
+def pressed_depth_m(
+    surface: SkinSurface,
+    T_base_probe: np.ndarray,
+    force_n: float,
+    *,
+    config: SkinContactConfig = SkinContactConfig(),
+    max_depth_m: float = 0.04,
+    tol_m: float = 1e-7,
+) -> np.ndarray:
+    """Depth along z_P at which a probe at rest presses on the skin with `force_n`.
+
+    The static force along the probe axis of the pose moved by d along z_P
+    (:func:`static_force_z`) grows monotonically with d; it is inverted by bisection, for all
+    poses at once.
+
+    Args:
+        surface: the skin (`Phantom.skin_surface_base`).
+        T_base_probe: (..., 4, 4) probe poses, each with its face centre on the undeformed skin.
+        force_n: the compressive force along z_P (e.g. F_d = 14 N).
+        config: the skin model (the rig's).
+        max_depth_m: the deepest depth searched.
+        tol_m: bisection tolerance.
+
+    Returns:
+        (...,) depths (m); a float array of shape () for one pose.
+
+    Raises:
+        SimError: a negative force, or one the skin does not reach within `max_depth_m`.
+    """
+    from sim.errors import SimError
+
+    T = np.asarray(T_base_probe, dtype=float)
+    if not (math.isfinite(force_n) and force_n >= 0.0):
+        raise SimError(f"pressing force {force_n} N must be finite and >= 0")
+
+    def f_z(d: np.ndarray) -> np.ndarray:
+        Td = T.copy()
+        Td[..., :3, 3] = T[..., :3, 3] + d[..., None] * T[..., :3, 2]
+        return static_force_z(surface, Td, config=config)
+
+    lo = np.full(T.shape[:-2], -0.01)
+    hi = np.full(T.shape[:-2], max_depth_m)
+    if np.any(f_z(hi) < force_n):
+        raise SimError(
+            f"the skin does not push back with {force_n} N within {1e3 * max_depth_m:.0f} mm "
+            "of a pose: is its face centre on the skin?"
+        )
+    while float(np.max(hi - lo)) > tol_m:
+        mid = 0.5 * (lo + hi)
+        below = f_z(mid) < force_n
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return np.asarray(0.5 * (lo + hi))
 
 
 @dataclass(frozen=True)

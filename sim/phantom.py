@@ -5,7 +5,10 @@ head), y towards the patient's left, z anterior (up). The patient lies supine.
 
 The internal anatomy (tissue label volumes) lives in `sim.anatomy` in the *unit* frame (scale
 1); a `Phantom` scales it about the origin, places it on the bed and adds respiratory motion of the
-organs. The ground-truth left-lobe longitudinal standard plane is `Phantom.standard_plane_base()`.
+organs. The ground-truth left-lobe longitudinal standard plane is `Phantom.standard_plane_base()`:
+the probe on the plane pressed in by the depth at which the skin contact model (`sim.contact`)
+pushes back with the working force, so a probe held there by the admittance controller at
+F_d = 14 N is exactly on it (issue 14: a fixed 9 mm left every scan 2.2 mm "off" along the axis).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from sim.anatomy import (
     Tissue,
     load_anatomy,
 )
+from sim.contact import SkinContactConfig, pressed_depth_m
 from sim.errors import PlacementError, SimError
 
 __all__ = [
@@ -32,6 +36,7 @@ __all__ = [
     "MARKER_IDS",
     "MARKER_SIDE_M",
     "PLACEMENTS",
+    "WORKING_FORCE_N",
     "Phantom",
     "Placement",
     "SkinShape",
@@ -42,8 +47,11 @@ __all__ = [
 BED_TOP_Z_BASE_M = -0.25  # bed top in the robot base frame (the UR3 stands on a pedestal)
 MARKER_IDS: dict[str, int] = {"navel": 0, "left_nipple": 1, "right_nipple": 2}
 MARKER_SIDE_M = 0.04  # printed ArUco side, cv2.aruco.DICT_4X4_50
-# How deep the probe face presses into the skin at the 14 N working force (skin ≈ 1.5 N/mm).
-CONTACT_INDENTATION_M = 0.009
+WORKING_FORCE_N = 14.0  # F_d of the paper (Sec. 3.4): the force the plane is defined at
+# A nominal depth for poses that need no exactness (snapshots, datasets): the contact model's
+# depth at 14 N on the standard plane, rounded (tests/sim/test_phantom.py keeps them together).
+# Poses that must be where the admittance holds the probe use `Phantom.pressed_pose_base`.
+CONTACT_INDENTATION_M = 0.0112
 
 
 @dataclass(frozen=True)
@@ -146,6 +154,8 @@ class Phantom:
         self.T_base_phantom = self.placement.T_base_phantom()
         self.T_phantom_base = np.linalg.inv(self.T_base_phantom)
         self._anatomy: Anatomy | None = None
+        self.contact_config = SkinContactConfig()  # the rig's skin (pressed poses are its)
+        self._plane_cache: dict[float, np.ndarray] = {}
 
     # ---- internal anatomy ----------------------------------------------------------------
     @property
@@ -232,6 +242,30 @@ class Phantom:
         T[:3, 3] = self.skin_point_base(x_ph, y_ph) + indentation_m * R_base_probe[:, 2]
         return T
 
+    def pressed_depth_m(
+        self, T_on_skin: np.ndarray, *, force_n: float = WORKING_FORCE_N
+    ) -> np.ndarray:
+        """Depth along z_P where probe(s) (..., 4, 4) on the skin press with `force_n`.
+
+        From the rig's skin contact model at rest (`sim.contact.pressed_depth_m`).
+        """
+        return pressed_depth_m(
+            self.skin_surface_base, T_on_skin, force_n, config=self.contact_config
+        )
+
+    def pressed_pose_base(
+        self,
+        x_ph: float,
+        y_ph: float,
+        R_base_probe: np.ndarray,
+        *,
+        force_n: float = WORKING_FORCE_N,
+    ) -> np.ndarray:
+        """(4, 4) T_base_probe above phantom (x, y), pressed in until it pushes with `force_n`."""
+        T = self.probe_on_skin_base(x_ph, y_ph, R_base_probe, indentation_m=0.0)
+        T[:3, 3] += float(self.pressed_depth_m(T, force_n=force_n)) * R_base_probe[:, 2]
+        return T
+
     def longitudinal_orientation_base(self, tilt_deg: float = 0.0) -> np.ndarray:
         """(3, 3) R_base_probe for a sagittal (longitudinal) scan, beam tilted cranially.
 
@@ -245,21 +279,28 @@ class Phantom:
         Ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
         return self.T_base_phantom[:3, :3] @ R0 @ Ry
 
-    def standard_plane_base(self, *, indentation_m: float = CONTACT_INDENTATION_M) -> np.ndarray:
+    def standard_plane_base(
+        self, *, indentation_m: float | None = None, force_n: float = WORKING_FORCE_N
+    ) -> np.ndarray:
         """(4, 4) T_base_probe of the ground-truth left-lobe longitudinal standard plane.
 
         The probe lies sagittally just below the xiphoid, 2 cm left of the midline (through the
-        left lobe and the aorta), its beam tilted 10° cranially under the xiphoid, pressed
-        `indentation_m` into the skin. In the image the left lobe is the triangle under the
-        abdominal wall with its sharp inferior edge towards the left (caudal) and the diaphragm
-        and heart at the right (cranial); the aorta runs behind it. Orientation: see
+        left lobe and the aorta), its beam tilted 10° cranially under the xiphoid, pressed into
+        the skin until it pushes back with `force_n` (the working force; ≈11.2 mm on the standard
+        phantom), or by `indentation_m` when given. In the image the left lobe is the triangle
+        under the abdominal wall with its sharp inferior edge towards the left (caudal) and the
+        diaphragm and heart at the right (cranial); the aorta runs behind it. Orientation: see
         `longitudinal_orientation_base` (x_P cranial, z_P into the body).
         """
         s = self.scale
         R = self.longitudinal_orientation_base(STANDARD_PLANE_TILT_DEG)
-        return self.probe_on_skin_base(
-            STANDARD_PLANE_X_M * s, STANDARD_PLANE_Y_M * s, R, indentation_m=indentation_m
-        )
+        x, y = STANDARD_PLANE_X_M * s, STANDARD_PLANE_Y_M * s
+        if indentation_m is not None:
+            return self.probe_on_skin_base(x, y, R, indentation_m=indentation_m)
+        key = float(force_n)
+        if key not in self._plane_cache:
+            self._plane_cache[key] = self.pressed_pose_base(x, y, R, force_n=key)
+        return self._plane_cache[key].copy()
 
     # ---- skin in the phantom frame -------------------------------------------------------
     def skin_height_phantom(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -5,8 +5,10 @@ the navel → nipple-midpoint skin path (the paper's S1 search path), with the r
 orientation q_r, and moves to the ground-truth left-lobe longitudinal standard plane through a few
 via-poses, each segment a minimum-jerk profile, with pauses, varying speed and small hand tremor;
 all from one seed. The poses are *targets* for the rig's 20 Hz pose command (the same interface as
-the browser gizmo): each one sits on the skin pressed in by the working indentation (≈9 mm ⇔
-14 N), and the rig's admittance controller corrects the depth.
+the browser gizmo): each one sits on the skin pressed in by the depth at which the skin contact
+model pushes back with the working force (`Phantom.pressed_depth_m`, ≈11 mm at 14 N), so the
+poses are where the rig's admittance controller holds the probe, and the demo ends on
+`Phantom.standard_plane_base()` as that defines it.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from sim.anatomy import STANDARD_PLANE_X_M, STANDARD_PLANE_Y_M
 from sim.errors import SimError
-from sim.phantom import CONTACT_INDENTATION_M, Phantom
+from sim.phantom import WORKING_FORCE_N, Phantom
 from sim.ultrasound import UltrasoundSim
 
 __all__ = [
@@ -62,24 +64,40 @@ def _phantom_xy(phantom: Phantom, p_base: np.ndarray) -> np.ndarray:
 
 
 def search_path_base(
-    phantom: Phantom, *, step_m: float = PATH_STEP_M, indentation_m: float = CONTACT_INDENTATION_M
+    phantom: Phantom, *, step_m: float = PATH_STEP_M, force_n: float = WORKING_FORCE_N
 ) -> np.ndarray:
     """(K, 4, 4) probe poses along the navel → nipple-midpoint skin path, orientation q_r.
 
     The path is the straight line between the two marker points in the horizontal plane; each
-    pose sits on the skin beneath it, pressed `indentation_m` along z_P.
+    pose sits on the skin beneath it, pressed in until it pushes with `force_n`.
     """
     m = phantom.markers_base()
     a = _phantom_xy(phantom, m["navel"])
     b = _phantom_xy(phantom, 0.5 * (m["left_nipple"] + m["right_nipple"]))
     n = max(2, int(np.linalg.norm(b - a) / step_m) + 1)
     R = reference_orientation_base(phantom)
-    return np.stack(
+    return _pressed(phantom, a + (b - a) * np.linspace(0.0, 1.0, n)[:, None], [R] * n, force_n)
+
+
+def _pressed(
+    phantom: Phantom,
+    xy: np.ndarray,
+    rotations: list[np.ndarray],
+    force_n: float,
+    extra_depth_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """(K, 4, 4) poses above phantom (x, y) (K, 2) pressed in to `force_n` (plus extra depth)."""
+    T = np.stack(
         [
-            phantom.probe_on_skin_base(float(xy[0]), float(xy[1]), R, indentation_m=indentation_m)
-            for xy in (a + (b - a) * u for u in np.linspace(0.0, 1.0, n))
+            phantom.probe_on_skin_base(float(x), float(y), R, indentation_m=0.0)
+            for (x, y), R in zip(xy, rotations, strict=True)
         ]
     )
+    depth = phantom.pressed_depth_m(T, force_n=force_n)
+    if extra_depth_m is not None:
+        depth = depth + extra_depth_m
+    T[:, :3, 3] += depth[:, None] * T[:, :3, 2]
+    return T
 
 
 def first_liver_index(
@@ -154,7 +172,7 @@ def scripted_demo(
     T_goal = phantom.standard_plane_base()
     R_ref = reference_orientation_base(phantom)
     s = phantom.scale
-    xy0 = _phantom_xy(phantom, path[k0][:3, 3] - CONTACT_INDENTATION_M * path[k0][:3, 2])
+    xy0 = _phantom_xy(phantom, path[k0][:3, 3])  # z_P is vertical on the path: xy of the skin
     goal_xy = _goal_xy(phantom)
     R_goal = T_goal[:3, :3]
 
@@ -222,11 +240,9 @@ def scripted_demo(
 
     xy += tremor((n, 2), 0.0003)
     rot_trem = tremor((n, 3), math.radians(0.15))
-    depth = CONTACT_INDENTATION_M + tremor((n,), 0.0004)
-    poses = np.empty((n, 4, 4))
-    for j in range(n):
-        R = (rots[j] * Rotation.from_rotvec(rot_trem[j])).as_matrix()
-        poses[j] = phantom.probe_on_skin_base(xy[j, 0], xy[j, 1], R, indentation_m=depth[j])
+    depth_tremor = tremor((n,), 0.0004)
+    R_all = [(rots[j] * Rotation.from_rotvec(rot_trem[j])).as_matrix() for j in range(n)]
+    poses = _pressed(phantom, xy, R_all, WORKING_FORCE_N, depth_tremor)
     poses[-1] = T_goal
     ends = tuple(float(starts[i] + durations[i]) for i in range(n_seg))
     return ScriptedDemo(t, poses, seed, float(rate_hz), k0, path, T_goal, ends)

@@ -14,8 +14,9 @@ from sim.anatomy import (
     clear_anatomy_cache,
     load_anatomy,
 )
+from sim.contact import SkinContact, static_force_z
 from sim.errors import PlacementError, SimError
-from sim.phantom import CONTACT_INDENTATION_M, Phantom
+from sim.phantom import CONTACT_INDENTATION_M, WORKING_FORCE_N, Phantom
 
 
 @pytest.fixture(scope="module")
@@ -84,11 +85,64 @@ def test_standard_plane_lies_in_the_left_lobe(phantom: Phantom) -> None:
     assert F[1, 3] == pytest.approx(STANDARD_PLANE_Y_M)
     assert F[:3, 1] == pytest.approx([0.0, -1.0, 0.0])  # image plane sagittal: y_P ⟂ it
     assert F[2, 2] < -0.9 and F[0, 2] > 0.1  # beam into the body, tilted cranially
-    contact = F[:3, 3] - CONTACT_INDENTATION_M * F[:3, 2]  # face centre before pressing
+    depth = float(phantom.pressed_depth_m(phantom.standard_plane_base(indentation_m=0.0)))
+    contact = F[:3, 3] - depth * F[:3, 2]  # face centre before pressing
     assert float(phantom.skin_height_phantom(contact[0], contact[1])) == pytest.approx(contact[2])
     axis = T[:3, 3] + np.outer(np.linspace(0.0, 0.10, 201), R[:, 2])
     labels = phantom.labels_at_base(axis)
     assert (labels == Tissue.LIVER).sum() * 0.0005 > 0.02  # > 2 cm of liver on the centre line
+
+
+@pytest.mark.parametrize("placement", ["A", "B", "-0.03,0.25,6"])
+def test_standard_plane_is_where_the_skin_pushes_back_with_the_working_force(
+    placement: str,
+) -> None:
+    ph = Phantom(placement)
+    T = ph.standard_plane_base()
+    f = float(static_force_z(ph.skin_surface_base, T))
+    assert f == pytest.approx(WORKING_FORCE_N, abs=0.01)
+    # the contact model at rest agrees (the stateful model, not the vectorised twin)
+    contact = SkinContact(ph.skin_surface_base)
+    assert float(contact.evaluate(T, dt_s=0.0).wrench_probe[2]) == pytest.approx(f, abs=1e-9)
+    # the nominal constant stays the depth the contact model gives on the plane
+    depth = float(ph.pressed_depth_m(ph.standard_plane_base(indentation_m=0.0)))
+    assert depth == pytest.approx(CONTACT_INDENTATION_M, abs=1e-4)
+    # the old fixed 9 mm was 2.2 mm shallow: that pose pushes back with far less than F_d
+    shallow = float(
+        static_force_z(ph.skin_surface_base, ph.standard_plane_base(indentation_m=0.009))
+    )
+    assert shallow < WORKING_FORCE_N - 3.0
+
+
+def test_static_force_is_the_contact_models_at_rest(phantom: Phantom) -> None:
+    rng = np.random.default_rng(0)
+    R0 = phantom.longitudinal_orientation_base(10.0)
+    poses = []
+    for _ in range(6):
+        x, y = rng.uniform(0.0, 0.2), rng.uniform(-0.06, 0.06)
+        T = phantom.probe_on_skin_base(x, y, R0, indentation_m=rng.uniform(-0.002, 0.015))
+        poses.append(T)
+    batch = static_force_z(phantom.skin_surface_base, np.stack(poses))
+    contact = SkinContact(phantom.skin_surface_base)
+    for T, f in zip(poses, batch, strict=True):
+        contact.reset()
+        assert float(contact.evaluate(T, dt_s=0.0).wrench_probe[2]) == pytest.approx(f, abs=1e-9)
+
+
+def test_pressed_depth_inverts_the_static_force(phantom: Phantom) -> None:
+    R = phantom.longitudinal_orientation_base(0.0)
+    T = np.stack([phantom.probe_on_skin_base(x, 0.0, R, indentation_m=0.0) for x in (0.0, 0.1)])
+    for force in (5.0, 14.0, 20.0):
+        d = phantom.pressed_depth_m(T, force_n=force)
+        pressed = T.copy()
+        pressed[:, :3, 3] += d[:, None] * T[:, :3, 2]
+        assert static_force_z(phantom.skin_surface_base, pressed) == pytest.approx(force, abs=1e-3)
+    with pytest.raises(SimError, match="does not push back"):
+        lifted = T[0].copy()
+        lifted[2, 3] += 0.1
+        phantom.pressed_depth_m(lifted)
+    with pytest.raises(SimError, match="must be finite"):
+        phantom.pressed_depth_m(T[0], force_n=-1.0)
 
 
 def test_placements_move_the_whole_phantom() -> None:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from sim.contact import static_force_z
 from sim.errors import SimError
-from sim.phantom import CONTACT_INDENTATION_M, Phantom
+from sim.phantom import CONTACT_INDENTATION_M, WORKING_FORCE_N, Phantom
 from sim.sonographer import (
     LIVER_VISIBLE_MIN_PX,
     ScriptedDemo,
@@ -76,6 +77,12 @@ def test_poses_are_pressed_into_the_skin(demos: list[ScriptedDemo], phantom: Pha
         h = phantom.skin_height_phantom(F[:, 0, 3], F[:, 1, 3])
         indent = h - F[:, 2, 3]
         assert np.all(np.abs(indent - CONTACT_INDENTATION_M) < 0.003)
+        # each pose is where the skin pushes back with F_d (± the hand's 0.4 mm depth tremor),
+        # and the final hold exactly: that is where the admittance controller holds the probe
+        f = static_force_z(phantom.skin_surface_base, d.T_base_probe)
+        assert np.all(np.abs(f - WORKING_FORCE_N) < 4.0)
+        assert np.abs(f - WORKING_FORCE_N).mean() < 1.0
+        assert f[-1] == pytest.approx(WORKING_FORCE_N, abs=0.01)
 
 
 def test_seeds_differ_and_repeat(
