@@ -107,3 +107,16 @@ class Rig(Protocol):
     def stop(self) -> None:
         """Hold the current pose and drop any pending target."""
         ...
+
+
+@runtime_checkable
+class AdmittanceRebase(Protocol):
+    """A rig whose admittance reference follows target heights and can carry its offset over.
+
+    Optional: the policy calls it where the targets' height source changes (the S1 → S2
+    switch), so that the force does not jump; rigs without it are used as they are.
+    """
+
+    def rebase_admittance(self) -> None:
+        """Absorb the along-axis step to the next commanded target into the admittance offset."""
+        ...

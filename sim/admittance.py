@@ -17,28 +17,73 @@ Two readings of Eq. (20) are offered (`AdmittanceConfig.z_reference`):
   target's own height is ignored and z is integrated by the admittance alone. Following a
   sloped skin at speed u then costs a steady force error D_a * u * slope (0.5 N at 1 cm/s on
   a 10 % slope).
-- `"target"`: p'_{t+1} = p^tar_{t+1} + R [0, 0, s_{t+1}]^T with s_{t+1} = s_t + v dt, the
-  usual admittance offset: heights in the target (from the point cloud in S1, from the demos
-  in S2) act as feed-forward and the admittance only corrects what they get wrong.
+- `"target"` (the default): p'_{t+1} = p^tar_{t+1} + R [0, 0, s_{t+1}]^T with
+  s_{t+1} = s_t + v dt, the usual admittance offset: heights in the target (from the point
+  cloud in S1, from the demos in S2) act as feed-forward and the admittance only corrects what
+  they get wrong. Where the target's height source changes (S1's skin heights → S2's pressed
+  demo heights, 11 mm apart), `SimRig.rebase_admittance` carries the offset over: the
+  along-axis step of the next target is absorbed into s, so the reference does not jump.
+
+Beyond the paper (issue 14; `AdmittanceConfig.paper()` switches all of it off):
+
+- an integral term, M_a v̇ + D_a v = e + K_i ∫e dt with e = F_ref − F_z, so that a feed-forward
+  that is wrong by a ramp (a slope the target heights miss) costs no steady force error; it
+  integrates only once F_z has first reached F_ref after switch-on (integrating the rise
+  made it overshoot and settle for seconds, +0.18 N after 4 s) and only while
+  |e| < `integral_band_n` (not after losing contact), clamped to ±`integral_limit_n`;
+- a force-rate limit: F_ref ramps from the force at switch-on to F_d at `force_rate_n_per_s`
+  instead of stepping, which removes the overshoot on first contact.
+
+With K_i = 0.5 /s and a skin of k ≈ 1.3–2 N/mm the loop D_a s² + k s + k K_i is over-damped
+(ζ ≈ 1.1–1.4, time constant ≈ 2 s for the integral).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 
 @dataclass(frozen=True)
 class AdmittanceConfig:
-    """The paper's admittance parameters (Sec. 3.4) and a safety speed bound."""
+    """The paper's admittance parameters (Sec. 3.4), a safety speed bound and our additions.
+
+    Attributes:
+        mass: M_a.
+        damping: D_a.
+        force_n: F_d.
+        max_speed_m_s: bound of |v| (safety).
+        z_reference: the reading of Eq. (20), see the module docstring (paper: "held").
+            "target" regulated 14.0 ± 0.05 N sliding at 1 cm/s where "held" left the
+            D_a·u·slope error (steady S2 14.5 ± 0.6 N in the scans of issue 14).
+        integral_gain_per_s: K_i of the integral term (paper: 0).
+        integral_band_n: the integral runs only while |F_ref − F_z| is below this.
+        integral_limit_n: clamp of K_i ∫e (anti-windup).
+        force_rate_n_per_s: ramp rate of F_ref towards F_d (paper: a step, inf).
+    """
 
     mass: float = 2.5  # M_a
     damping: float = 500.0  # D_a
     force_n: float = 14.0  # F_d
     max_speed_m_s: float = 0.05
-    z_reference: Literal["held", "target"] = "held"  # the reading of Eq. (20), see above
+    z_reference: Literal["held", "target"] = "target"
+    integral_gain_per_s: float = 0.5
+    integral_band_n: float = 3.0
+    integral_limit_n: float = 4.0
+    force_rate_n_per_s: float = 40.0
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> AdmittanceConfig:
+        """Eqs. (19)–(20) as printed: z held, no integral term, F_d as a step."""
+        values: dict[str, Any] = {
+            "z_reference": "held",
+            "integral_gain_per_s": 0.0,
+            "force_rate_n_per_s": math.inf,
+        }
+        return cls(**{**values, **overrides})
 
 
 @dataclass(frozen=True)
@@ -77,27 +122,46 @@ class WrenchKalman:
 
 
 class Admittance:
-    """Eq. (19) integrated by explicit Euler at the servo rate.
+    """Eq. (19) integrated by explicit Euler at the servo rate, with the additions above.
 
     Args:
-        config: M_a, D_a, F_d.
+        config: M_a, D_a, F_d and the additions.
     """
 
     def __init__(self, *, config: AdmittanceConfig = AdmittanceConfig()) -> None:
         self.config = config
-        self.force_n = config.force_n
+        self.force_n = config.force_n  # F_d
+        self.force_ref_n = config.force_n  # F_ref, ramping towards F_d
+        self.integral_n = 0.0  # K_i ∫e
+        self._crossed = False  # F_z has reached F_ref since the last reset
         self.v = 0.0
 
-    def reset(self) -> None:
-        """Zero the admittance velocity."""
+    def reset(self, force_now_n: float | None = None) -> None:
+        """Zero the velocity and the integral; F_ref restarts from `force_now_n` (else F_d)."""
         self.v = 0.0
+        self.integral_n = 0.0
+        self._crossed = False
+        self.force_ref_n = self.force_n if force_now_n is None else float(force_now_n)
 
     def step(self, force_z_n: float, *, dt_s: float) -> float:
         """Advance Eq. (19) by dt_s; returns v^P_{t+1} (m/s, + into the body).
 
-        v_{t+1} = v_t + dt / M_a * (F_d - F_z - D_a v_t)
+        v_{t+1} = v_t + dt / M_a * (e + K_i ∫e - D_a v_t),  e = F_ref - F_z
+        (the paper's law when K_i = 0 and F_ref = F_d).
         """
         cfg = self.config
-        self.v += dt_s / cfg.mass * (self.force_n - force_z_n - cfg.damping * self.v)
+        rate = cfg.force_rate_n_per_s * dt_s
+        gap = self.force_n - self.force_ref_n
+        self.force_ref_n = (
+            self.force_n if abs(gap) <= rate else self.force_ref_n + rate * gap / abs(gap)
+        )
+        e = self.force_ref_n - force_z_n
+        self._crossed |= e <= 0.0  # no integrating while first pressing in: it would overshoot
+        if cfg.integral_gain_per_s > 0.0 and self._crossed and abs(e) < cfg.integral_band_n:
+            lim = cfg.integral_limit_n
+            self.integral_n = float(
+                np.clip(self.integral_n + cfg.integral_gain_per_s * e * dt_s, -lim, lim)
+            )
+        self.v += dt_s / cfg.mass * (e + self.integral_n - cfg.damping * self.v)
         self.v = float(np.clip(self.v, -cfg.max_speed_m_s, cfg.max_speed_m_s))
         return self.v

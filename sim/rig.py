@@ -35,6 +35,7 @@ from sim.ur3 import (
 from sim.world import PHYSICS_RATE_HZ, build_world
 
 US_SHAPE = (256, 256)
+FEED_FORWARD_ARRIVED_M = 0.001  # the target is "reached" along the probe axis (offset presses)
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,7 @@ class SimRig:
         self._T_target = self._T_ref.copy()
         self._p_nom = self._T_ref[:3, 3].copy()
         self._adm_offset_m = 0.0
+        self._rebase_pending = False
         self._lin_step_m = math.inf  # bounded by the speed limits until the first command
         self._ang_step_rad = math.inf
         self._wrench_raw = np.zeros(6)
@@ -267,6 +269,13 @@ class SimRig:
         # a target streamed at the tick rate is spread evenly over the tick (like servoj with
         # t = 1/20 s) instead of being reached in the first servo step and then waited at
         per_tick = max(1, self._servo_steps_in_next_tick())
+        feed_forward = self._admittance.config.z_reference == "target"
+        if self._rebase_pending and self._admittance_on and feed_forward:
+            axis = self._T_ref[:3, 2]
+            step = float((T[:3, 3] - self._p_nom) @ axis)
+            self._p_nom = self._p_nom + step * axis
+            self._adm_offset_m -= step
+        self._rebase_pending = False
         d = T[:3, 3] - self._p_nom
         if self._admittance_on and self._admittance.config.z_reference == "held":
             d[2] = 0.0
@@ -283,12 +292,27 @@ class SimRig:
         """
         if not (math.isfinite(force_n) and 0.0 <= force_n <= 40.0):
             raise CommandError(f"admittance force {force_n} N must be finite and in [0, 40] N")
-        if bool(enabled) != self._admittance_on:
-            self._admittance.reset()
-            self._adm_offset_m = 0.0
-            self._p_nom = self._T_ref[:3, 3].copy()  # no jump when switching either way
-        self._admittance_on = bool(enabled)
         self._admittance.force_n = float(force_n)
+        if bool(enabled) != self._admittance_on:
+            # F_ref ramps from the force now (the force-rate limit); no jump either way
+            self._admittance.reset(float(self._wrench_filtered[2]) if enabled else None)
+            self._adm_offset_m = 0.0
+            self._rebase_pending = False
+            self._p_nom = self._T_ref[:3, 3].copy()
+        self._admittance_on = bool(enabled)
+
+    def rebase_admittance(self) -> None:
+        """Carry the admittance offset over a change of the targets' height source.
+
+        The along-probe-axis step from the reference to the *next* commanded target is absorbed
+        into the offset s (`"target"` reading of Eq. 20), so the reference does not jump: at the
+        S1 → S2 switch, S1's skin heights from the point cloud give way to S2's pressed demo
+        heights ≈ 11 mm deeper, and without this the probe pressed 11 mm too far (force ceiling
+        within three ticks). Hand guiding calls it before every command, so the gizmo's height
+        is ignored along the axis and the admittance alone decides the depth. No effect when
+        admittance is off or with the paper's `"held"` reading, which ignores target heights.
+        """
+        self._rebase_pending = True
 
     def stop(self) -> None:
         """Hold the current reference pose: drop the target and switch admittance off."""
@@ -297,6 +321,7 @@ class SimRig:
         self._admittance_on = False
         self._admittance.reset()
         self._adm_offset_m = 0.0
+        self._rebase_pending = False
 
     # ---- extras for the studio and for evaluation (not part of the Protocol) -------------
     @property
@@ -384,7 +409,12 @@ class SimRig:
             if held:
                 p += R_ref[:, 2] * v * dt  # Eq. (20)
             else:
-                self._adm_offset_m += v * dt
+                # While the nominal point is itself still travelling into the body towards a
+                # deeper target, the offset must not press in as well: both would add up (an
+                # approach from above with admittance on hit 25 N).
+                ahead = float((self._T_target[:3, 3] - self._p_nom) @ R_ref[:, 2])
+                if v < 0.0 or ahead < FEED_FORWARD_ARRIVED_M:
+                    self._adm_offset_m += v * dt
                 p += R_ref[:, 2] * self._adm_offset_m
         # the admittance may push, but never out of the workspace box (e.g. through the bed)
         p = np.clip(p, self.servo.workspace_min_m, self.servo.workspace_max_m)

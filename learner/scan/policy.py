@@ -13,6 +13,8 @@ Safety is part of the policy, checked every tick:
 * contact-force ceiling (default 25 N) → protective stop;
 * every command is limited to a maximum translation and rotation per tick;
 * targets in contact stages must lie in a workspace box around the phantom (in W);
+* S1 → S2: a rig that supports it (`learner.rig.AdmittanceRebase`) carries its admittance
+  offset over the change from S1's skin heights to S2's pressed demo heights (no force step);
 * contact lost in S2: the target is held (the admittance controller presses back in) and the
   scan stops if contact is not re-established within ``lost_contact_ticks``;
 * a target the rig refuses (IK failure, malformed) → stop.
@@ -37,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from learner.frames import invert_pose
 from learner.image_state import NOT_VISIBLE, image_state
 from learner.manifold import quat_from_matrix
-from learner.rig import Rig, RigObservation
+from learner.rig import AdmittanceRebase, Rig, RigObservation
 from learner.scan.outcome import Outcome, ScanResult, Stage, TickReport
 from learner.scan.s1 import (
     Landmarks,
@@ -434,6 +436,10 @@ class ScanPolicy:
                 lookahead=cfg.lookahead_steps,
                 min_progress=cfg.min_progress_steps,
             )
+            if isinstance(self.rig, AdmittanceRebase):
+                # S2's targets carry the demos' pressed heights, S1's the point cloud's skin
+                # heights: the rig's admittance offset is carried over, not added on top.
+                self.rig.rebase_admittance()
             self._enter(Stage.S2)
             return self._report(
                 obs,

@@ -88,6 +88,36 @@ def test_full_scan_completes_switching_at_the_first_waypoint_meeting_eq1(model) 
     assert np.all(np.diff([r.phase for r in s2]) > -0.05)
 
 
+class _RebasingRig(FakeRig):
+    """The fake rig with the optional `AdmittanceRebase` method, recording when it is called."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.rebased_at: list[int] = []
+        self.ticks = 0
+
+    def tick(self):
+        self.ticks += 1
+        return super().tick()
+
+    def rebase_admittance(self) -> None:
+        self.rebased_at.append(self.ticks)
+
+
+def test_the_admittance_offset_is_carried_over_once_at_the_switch(model) -> None:
+    from learner.rig import AdmittanceRebase
+
+    assert not isinstance(FakeRig(seed=1), AdmittanceRebase)  # optional: the plain rig scans
+    rig = _RebasingRig(seed=1)
+    assert isinstance(rig, AdmittanceRebase)
+    result, reports = _run(model, rig)
+    assert result.outcome is Outcome.COMPLETED, result.message
+    switch = next(r for r in reports if r.message.startswith("Eq. (1) met"))
+    # once, on the switch tick, before S2's first command
+    assert rig.rebased_at == [switch.tick]
+    assert switch.command is None
+
+
 def test_every_command_respects_the_step_limit(model) -> None:
     rig = FakeRig(seed=2)
     policy = ScanPolicy(

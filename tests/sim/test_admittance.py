@@ -1,4 +1,6 @@
-"""Kalman filter and Eqs. (19)–(20): stability at the servo rate, force regulation on the rig."""
+"""Kalman filter and Eqs. (19)–(20): stability at the servo rate, force regulation on the rig,
+and what issue 14 adds to the paper's law (feed-forward with rebase, integral term, force-rate
+limit), each against the paper's literal controller, which stays selectable."""
 
 import numpy as np
 import pytest
@@ -52,7 +54,7 @@ def _probe_down(rig: SimRig, x_ph: float, lift_m: float) -> np.ndarray:
 def test_pressing_converges_to_14n_and_holds_it_while_sliding(z_reference, speed_m_s):
     # "held" (Eq. 20 as printed) pays D_a * speed * slope while sliding up the sloped skin, so
     # it is checked at a slow 4 mm/s; "target" uses the target heights as feed-forward.
-    config = AdmittanceConfig(z_reference=z_reference)
+    config = AdmittanceConfig.paper() if z_reference == "held" else AdmittanceConfig()
     rig = SimRig("A", seed=0, ultrasound=False, admittance=config)
     try:
         rig.command_pose(_probe_down(rig, 0.02, 0.01))  # 1 cm above the skin
@@ -93,5 +95,135 @@ def test_pressing_converges_to_14n_and_holds_it_while_sliding(z_reference, speed
         assert abs(slide_ss.mean() - 14.0) < 0.3 and slide_ss.std() < 0.3
         assert np.all(np.abs(slide_ss - 14.0) < 1.0)
         assert x_ph == pytest.approx(0.08, abs=0.005)  # it really slid
+    finally:
+        rig.close()
+
+
+def _moving_skin_loop(config: AdmittanceConfig, rise_m_s: float, seconds: float = 12.0):
+    """Eq. (19) against an ideal spring skin rising at `rise_m_s` (sliding up a slope with the
+    target height held): the probe z is integrated from v only, like the paper's Eq. (20)."""
+    adm = Admittance(config=config)
+    adm.reset(0.0)
+    dt, z, forces = 1.0 / 125.0, 0.0, []
+    for k in range(int(seconds * 125)):
+        skin = rise_m_s * k * dt
+        f = 1500.0 * max(z - (-skin), 0.0)  # z into the body; the skin comes up towards it
+        forces.append(f)
+        z += adm.step(f, dt_s=dt) * dt
+    return np.array(forces)
+
+
+def test_the_integral_term_removes_the_sliding_error_of_the_paper_law():
+    rise = 0.0015  # 1 cm/s up a 15 % slope
+    paper = _moving_skin_loop(AdmittanceConfig.paper(), rise)[-250:]
+    ours = _moving_skin_loop(AdmittanceConfig(), rise)[-250:]
+    # the paper's law: D_a * v = F_d - F_z in steady state, 500 * 0.0015 = 0.75 N too much
+    assert paper.mean() == pytest.approx(14.0 + 500.0 * rise, abs=0.02)
+    assert abs(ours.mean() - 14.0) < 0.02
+
+
+def test_the_force_reference_ramps_and_the_paper_steps():
+    ours = Admittance(config=AdmittanceConfig(force_rate_n_per_s=40.0))
+    ours.reset(2.0)
+    refs = []
+    for _ in range(60):
+        ours.step(2.0, dt_s=0.008)
+        refs.append(ours.force_ref_n)
+    assert np.all(np.diff(refs) <= 40.0 * 0.008 + 1e-12) and refs[-1] == pytest.approx(14.0)
+    assert refs[0] == pytest.approx(2.0 + 0.32)
+    paper = Admittance(config=AdmittanceConfig.paper())
+    paper.reset(2.0)
+    paper.step(2.0, dt_s=0.008)
+    assert paper.force_ref_n == 14.0 and paper.integral_n == 0.0
+
+
+def test_the_paper_config_is_eq_19_20_as_printed():
+    cfg = AdmittanceConfig.paper()
+    assert cfg.z_reference == "held" and cfg.integral_gain_per_s == 0.0
+    assert (cfg.mass, cfg.damping, cfg.force_n) == (2.5, 500.0, 14.0)
+    adm = Admittance(config=cfg)
+    v = adm.step(10.0, dt_s=0.008)
+    assert v == pytest.approx(0.008 / 2.5 * (14.0 - 10.0))  # v_1 = dt / M_a (F_d - F_z)
+
+
+def _pressed_down(rig: SimRig, x_ph: float) -> np.ndarray:
+    R = rig.phantom.T_base_phantom[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    return rig.phantom.pressed_pose_base(x_ph, 0.0, R)
+
+
+def _press(rig: SimRig, T: np.ndarray, ticks: int = 80) -> list[float]:
+    lifted = T.copy()
+    lifted[:3, 3] -= 0.005 * T[:3, 2]
+    rig.command_pose(lifted)
+    for _ in range(30):
+        rig.tick()
+    rig.command_pose(T)
+    rig.set_admittance(True, force_n=14.0)
+    return [float(rig.tick().wrench_filtered[2]) for _ in range(ticks)]
+
+
+def _slide_up_the_slope(config: AdmittanceConfig) -> np.ndarray:
+    """Slide 7 cm up the steepest part of the midline (slope 10–15 %) at 1 cm/s."""
+    rig = SimRig("A", seed=3, ultrasound=False, admittance=config)
+    try:
+        _press(rig, _pressed_down(rig, 0.06))
+        forces = []
+        n = round(0.07 / 0.01 * 20)
+        for k in range(1, n + 1):
+            rig.command_pose(_pressed_down(rig, 0.06 + 0.07 * k / n))
+            forces.append(float(rig.tick().wrench_filtered[2]))
+        return np.array(forces[20:])
+    finally:
+        rig.close()
+
+
+@pytest.mark.slow
+def test_sliding_over_the_sloped_skin_holds_14n_and_the_paper_law_does_not():
+    ours = _slide_up_the_slope(AdmittanceConfig())
+    print(f"\nours {ours.mean():.3f} ± {ours.std():.3f} N", end="")
+    assert abs(ours.mean() - 14.0) < 0.1 and ours.std() < 0.3
+    paper = _slide_up_the_slope(AdmittanceConfig.paper())
+    print(f", paper {paper.mean():.3f} ± {paper.std():.3f} N")
+    assert paper.mean() - 14.0 > 0.3  # D_a * u * slope ≈ 0.5–0.75 N
+
+
+def _switch_step(*, rebase: bool) -> float:
+    """Largest force change over 3 s after the targets jump 5 mm deeper along the probe axis
+    (a change of height source, as at the S1 → S2 switch)."""
+    rig = SimRig("A", seed=4, ultrasound=False)
+    try:
+        T = _pressed_down(rig, 0.03)
+        before = _press(rig, T, ticks=100)
+        deeper = T.copy()
+        deeper[:3, 3] += 0.005 * T[:3, 2]
+        if rebase:
+            rig.rebase_admittance()
+        after = []
+        for _ in range(60):
+            rig.command_pose(deeper)
+            after.append(float(rig.tick().wrench_filtered[2]))
+        return float(np.max(np.abs(np.array(after) - before[-1])))
+    finally:
+        rig.close()
+
+
+@pytest.mark.slow
+def test_no_force_step_at_a_switch_with_a_5mm_height_mismatch():
+    assert _switch_step(rebase=True) < 1.0
+    assert _switch_step(rebase=False) > 5.0  # what the rebase prevents: ≈ 2 N/mm * 5 mm
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "config", [AdmittanceConfig(), AdmittanceConfig.paper()], ids=["ours", "paper"]
+)
+def test_a_probe_held_at_14n_on_the_plane_is_on_the_standard_plane(config):
+    rig = SimRig("B", seed=5, ultrasound=False, admittance=config)
+    try:
+        plane = rig.phantom.standard_plane_base()
+        forces = _press(rig, plane, ticks=120)
+        assert abs(np.mean(forces[-40:]) - 14.0) < 0.1
+        T = rig.observe().T_base_probe
+        assert np.linalg.norm(T[:3, 3] - plane[:3, 3]) < 3e-4
     finally:
         rig.close()
