@@ -43,7 +43,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-fig11", action="store_true", help="skip the extra placement-B scan of Fig. 11"
     )
+    parser.add_argument(
+        "--admittance",
+        choices=ADMITTANCE_CHOICES,
+        default="ours",
+        help="force controller: 'ours' (feed-forward, rebased at the switch, integral term, "
+        "force-rate limit; default) or 'paper' (Eqs. 19-20 as printed, for comparison)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="report folder")
+
+
+ADMITTANCE_CHOICES = ("ours", "paper")
+
+
+def admittance_config(name: str) -> Any:
+    """The rig's `AdmittanceConfig` for `--admittance` (ours or the paper's)."""
+    from sim.admittance import AdmittanceConfig
+
+    if name not in ADMITTANCE_CHOICES:
+        raise InvalidArgument(f"--admittance: use one of {', '.join(ADMITTANCE_CHOICES)}")
+    return AdmittanceConfig.paper() if name == "paper" else AdmittanceConfig()
 
 
 def repeatability(positions: np.ndarray, quats: np.ndarray) -> tuple[float, float]:
@@ -100,9 +119,61 @@ def summarise(reports: Sequence[ScanReport]) -> dict[str, Any]:
         "force_steady_std_n": force_std[0],
         "force_max_n": max((r.force_max_n for r in reports), default=math.nan),
         "realtime_factor_mean": _nan_stats([r.realtime_factor for r in reports])[0],
+        **force_plane_summary(reports),
         "outcomes": outcomes,
         "sessions": [r.session for r in reports],
     }
+
+
+def force_plane_summary(reports: Sequence[ScanReport]) -> dict[str, Any]:
+    """Issue 14's columns: S2's steady force, the switch step, the plane error split.
+
+    Forces over every run that reached S2; plane errors over the successful runs.
+    """
+    ok = [r for r in reports if r.success]
+    s2 = [r for r in reports if math.isfinite(r.force_s2_steady_mean_n)]
+    mean = [r.force_s2_steady_mean_n for r in s2]
+    return {
+        "force_s2_steady_mean_n": _nan_stats(mean)[0],
+        "force_s2_steady_mean_worst_n": max(mean, key=lambda f: abs(f - 14.0), default=math.nan),
+        "force_s2_steady_std_n": _nan_stats([r.force_s2_steady_std_n for r in s2])[0],
+        "force_s2_steady_std_max_n": max((r.force_s2_steady_std_n for r in s2), default=math.nan),
+        "force_switch_step_max_n": max(
+            (r.force_switch_step_n for r in reports if math.isfinite(r.force_switch_step_n)),
+            default=math.nan,
+        ),
+        "plane_error_axial_mm_mean": _nan_stats([r.plane_error_axial_mm for r in ok])[0],
+        "plane_error_lateral_mm_mean": _nan_stats([r.plane_error_lateral_mm for r in ok])[0],
+    }
+
+
+def force_plane_markdown(table: dict[str, dict[str, Any]]) -> list[str]:
+    """The issue-14 table: contact force in S2 and at the switch, plane error split."""
+    lines = [
+        "",
+        "| Strategy | S2 steady force (N), mean / worst run | S2 std (N), mean / max "
+        "| max force (N) | switch step (N) | plane error along axis / across skin (mm) "
+        "| plane error max (mm / °) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s, row in table.items():
+        lines.append(
+            f"| {s} | {_fmt(row['force_s2_steady_mean_n'], '.3f')} / "
+            f"{_fmt(row['force_s2_steady_mean_worst_n'], '.3f')} | "
+            f"{_fmt(row['force_s2_steady_std_n'], '.3f')} / "
+            f"{_fmt(row['force_s2_steady_std_max_n'], '.3f')} | "
+            f"{_fmt(row['force_max_n'], '.2f')} | {_fmt(row['force_switch_step_max_n'], '.2f')} | "
+            f"{_fmt(row['plane_error_axial_mm_mean'], '+.2f')} / "
+            f"{_fmt(row['plane_error_lateral_mm_mean'], '.2f')} | "
+            f"{_fmt(row['plane_error_mm_max'], '.2f')} / "
+            f"{_fmt(row['plane_error_deg_max'], '.2f')} |"
+        )
+    lines += [
+        "",
+        "S2 steady = S2 in contact after its first second; switch step = the largest change of "
+        "the filtered force in the 2 s after S1 → S2; along axis is + when deeper than the plane.",
+    ]
+    return lines
 
 
 def _fmt(v: Any, spec: str = ".4f") -> str:
@@ -115,7 +186,8 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "",
         f"Model `{meta['model']}`, placement {meta['placement']}, breathing "
         f"{meta['breathing_mm']} mm / {meta['breathing_period_s']} s, J = {meta['runs']} runs "
-        f"per strategy (seeds {meta['seed']}…{meta['seed'] + meta['runs'] - 1}).",
+        f"per strategy (seeds {meta['seed']}…{meta['seed'] + meta['runs'] - 1}), force "
+        f"controller {meta.get('admittance', 'ours')}.",
         "",
         "| Strategy | e_p (m) | e_q (rad) | inference steps | successes | enBIP step, median (ms) "
         "| plane error (mm / °) | steady force (N) |",
@@ -136,6 +208,7 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "Paper (Table 3): A 0.0024 m / 0.0153 rad / 244 ± 12 / 10 of 10; B 0.0012 / 0.0091 / "
         "303 ± 6 / 10; C 0.0046 / 0.0295 / 170 ± 13 / 10; D 0.0041 / 0.0255 / 175 ± 26 / 8; "
         "force 13.92 ± 0.32 N at 14 N.",
+        *force_plane_markdown(table),
         "",
         "e_p, e_q, steps and plane errors over the successful runs; success = φ ≥ 0.98 without a "
         "stop and the final pose within 5 mm / 5° of the ground-truth standard plane.",
@@ -164,8 +237,10 @@ def evaluate(
     out: Path | None = None,
     segmenter_factory: Callable[[Any], Any] | None = None,
     progress: Callable[[str], None] | None = None,
+    admittance: str = "ours",
 ) -> dict[str, Any]:
     """Run the evaluation and write the report; returns the JSON report."""
+    adm = admittance_config(admittance)
     if runs < 1:
         raise InvalidArgument(f"--runs must be at least 1, got {runs}")
     strategies = [s.strip().upper() for s in strategies if s.strip()]
@@ -192,6 +267,7 @@ def evaluate(
                 seg_model=seg_model,
                 segmenter_factory=segmenter_factory,
                 keep_trace=True,
+                admittance=adm,
             )
             all_reports[s].append(rep)
             if progress:
@@ -214,6 +290,7 @@ def evaluate(
             seg_model=seg_model,
             segmenter_factory=segmenter_factory,
             keep_trace=True,
+            admittance=adm,
         )
         if progress:
             progress(f"placement {other} for Fig. 11: {extra[other].outcome}")
@@ -228,6 +305,7 @@ def evaluate(
         "breathing_period_s": breathing_period_s,
         "runs": runs,
         "seed": seed,
+        "admittance": admittance,
     }
     scan_model, _ = load_scan_model(model_dir)
     from server.pipelines.figures import write_figures
@@ -276,6 +354,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             fig11=not args.no_fig11,
             out=args.out,
             progress=progress,
+            admittance=args.admittance,
         )
     except (ServerError, SimError) as exc:
         raise InvalidArgument(str(exc)) from None

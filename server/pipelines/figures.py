@@ -158,6 +158,63 @@ def fig10(out: Path, rep: ScanReport) -> Path:
     return path
 
 
+PAPER_FORCE_BAND_N = (13.92, 0.32)  # the paper's measured steady force, mean ± std (Sec. 3.4)
+
+
+def fig10_contact(out: Path, reps: Sequence[ScanReport]) -> Path | None:
+    """Fig. 10 for issue 14: force through S1, the S1 → S2 switch and S2, target and paper band.
+
+    Top: one scan over S1 and S2 (time from the start of S1), the switch marked. Bottom: every
+    run's force around its switch (time from the switch), to show the step there.
+    """
+    runs = [r for r in reps if r.trace is not None and r.stage_switch_tick >= 0]
+    if not runs:
+        return None
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6.5))
+    f_d = next((r.force_target_n for r in runs if np.isfinite(r.force_target_n)), 14.0)
+    mean, sd = PAPER_FORCE_BAND_N
+    for ax in (a1, a2):
+        ax.axhspan(mean - sd, mean + sd, color="#f4d03f", alpha=0.35, lw=0, label="paper ±1σ")
+        ax.axhline(f_d, ls="--", lw=0.9, color="k", label=f"target F_d = {f_d:.0f} N")
+        ax.set_ylabel("filtered force f_z (N)")
+    rep = _first(runs) or runs[0]
+    assert rep.trace is not None
+    tr = rep.trace
+    t = np.asarray(tr.t_s, dtype=float)
+    sel = np.array([s in ("s1", "s2") for s in tr.stage])
+    if sel.any():
+        t0 = t[sel][0]
+        k = rep.stage_switch_tick
+        f = np.asarray(tr.force_n, dtype=float)
+        for stage, colour in (("s1", "tab:green"), ("s2", "tab:blue")):
+            m = np.array([s == stage for s in tr.stage])
+            a1.plot(t[m] - t0, f[m], ".", ms=2, color=colour, label=stage.upper())
+        if 0 <= k < len(t):
+            a1.axvline(t[k] - t0, color="tab:red", lw=1, label="switch S1 → S2")
+    a1.set_xlabel("time from the start of S1 (s)")
+    a1.set_title(
+        f"Fig. 10: contact force, strategy {rep.strategy}, seed {rep.seed}: S2 steady "
+        f"{rep.force_s2_steady_mean_n:.2f} ± {rep.force_s2_steady_std_n:.2f} N, switch step "
+        f"{rep.force_switch_step_n:.2f} N"
+    )
+    a1.legend(fontsize=7, ncol=3)
+    for r in runs:
+        assert r.trace is not None
+        t_r = np.asarray(r.trace.t_s, dtype=float)
+        k = r.stage_switch_tick
+        lo, hi = max(0, k - 40), min(len(t_r), k + 100)
+        a2.plot(t_r[lo:hi] - t_r[k], np.asarray(r.trace.force_n[lo:hi]), lw=0.8)
+    a2.axvline(0.0, color="tab:red", lw=1)
+    a2.set_xlabel("time from the switch (s)")
+    a2.set_title(f"all {len(runs)} runs around the switch", fontsize=9)
+    fig.tight_layout()
+    path = out / "fig10_force_s1_s2.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def fig11(out: Path, runs: Mapping[str, ScanReport]) -> Path:
     """Probe paths at two placements: in the base frame (apart) and in W (together)."""
     plt = _plt()
@@ -199,6 +256,9 @@ def write_figures(
     if rep is not None:
         paths.append(fig7(out, model, rep))
         paths.append(fig10(out, rep))
+    contact = fig10_contact(out, reports[first_strategy])
+    if contact is not None:
+        paths.append(contact)
     paths += fig8_9(out, model, reports)
     if rep is not None and extra:
         paths.append(fig11(out, {placement: rep, **extra}))

@@ -276,6 +276,13 @@ class ScanReport:
     calibration_error_mm: float
     calibration_error_deg: float
     session: str
+    # Issue 14: the plane error split, S2's steady force and the force step at the switch.
+    plane_error_axial_mm: float = math.nan  # along the plane pose's probe axis, + deeper
+    plane_error_lateral_mm: float = math.nan  # across the skin (perpendicular to that axis)
+    force_s2_steady_mean_n: float = math.nan  # S2 in contact, after its first second
+    force_s2_steady_std_n: float = math.nan
+    force_switch_step_n: float = math.nan  # max |F - F(switch)| over the 2 s after the switch
+    force_target_n: float = math.nan  # F_d
     trace: ScanTrace | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
@@ -324,6 +331,7 @@ def run_scan(
     rig: Any | None = None,
     on_policy: Callable[[ScanPolicy], None] | None = None,
     seg_threads: int = 1,
+    admittance: Any | None = None,
 ) -> ScanReport:
     """Run one full autonomous scan on a fresh `SimRig` and report it.
 
@@ -352,6 +360,8 @@ def run_scan(
         on_policy: called once with the policy before its first step (the studio reads the
             planned S1 path and the enBIP prediction from it, read-only).
         seg_threads: torch threads of the segmentation network (see `load_segmenter`).
+        admittance: the fresh rig's `sim.admittance.AdmittanceConfig` (default: ours;
+            `AdmittanceConfig.paper()` for Eqs. 19–20 as printed).
 
     Raises:
         ScanSetupError: a missing model; PlacementError for a bad placement.
@@ -394,6 +404,7 @@ def run_scan(
             seed=seed,
             breathing_amplitude_mm=breathing_mm,
             breathing_period_s=breathing_period_s,
+            **({} if admittance is None else {"admittance": admittance}),
         )
     # Compile / load the enBIP step kernel now, so the scan's per-step times are honest.
     scan_model.enbip.start(rng=0).step(np.zeros(scan_model.enbip.n_dims))
@@ -513,7 +524,12 @@ def run_scan(
             session=session,
             trace=trace if keep_trace else None,
         )
-        return replace(report_out, outcome=outcome, message=message)
+        return replace(
+            report_out,
+            outcome=outcome,
+            message=message,
+            **_force_plane_figures(result, rig, s2_forces, forces, cfg.force_n),
+        )
     finally:
         if rec is not None:
             rec.abort()
@@ -542,6 +558,43 @@ def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:
     if result.T_base_probe_final is None:
         return math.nan, math.nan
     return pose_error(result.T_base_probe_final, rig.phantom.standard_plane_base())
+
+
+def plane_error_split(T_base_probe: np.ndarray, T_plane: np.ndarray) -> tuple[float, float]:
+    """(along-axis mm, across-skin mm) of a probe pose's position error to the plane pose.
+
+    Along-axis: the component along the plane pose's probe z (into the body), + when deeper
+    than the plane; across-skin: the norm of the rest.
+    """
+    d = np.asarray(T_base_probe[:3, 3] - T_plane[:3, 3], dtype=float)
+    z = np.asarray(T_plane[:3, 2], dtype=float)
+    axial = float(d @ z)
+    return axial * 1e3, float(np.linalg.norm(d - axial * z)) * 1e3
+
+
+SWITCH_WINDOW_TICKS = 40  # 2 s at 20 Hz
+STEADY_SKIP_TICKS = 20  # S2's first second
+
+
+def _force_plane_figures(
+    result: ScanResult, rig: Any, s2_forces: list[float], forces: list[float], force_n: float
+) -> dict[str, float]:
+    """The issue-14 figures of one scan (see the `ScanReport` fields)."""
+    out: dict[str, float] = {"force_target_n": float(force_n)}
+    if result.T_base_probe_final is not None:
+        axial, lateral = plane_error_split(
+            result.T_base_probe_final, rig.phantom.standard_plane_base()
+        )
+        out["plane_error_axial_mm"], out["plane_error_lateral_mm"] = axial, lateral
+    st = np.asarray(s2_forces[STEADY_SKIP_TICKS:], dtype=float)
+    if st.size:
+        out["force_s2_steady_mean_n"] = float(st.mean())
+        out["force_s2_steady_std_n"] = float(st.std())
+    k = result.stage_switch_tick
+    if 0 <= k < len(forces):
+        window = np.asarray(forces[k : k + SWITCH_WINDOW_TICKS + 1], dtype=float)
+        out["force_switch_step_n"] = float(np.max(np.abs(window - forces[k])))
+    return out
 
 
 def _trace_tick(trace: ScanTrace, policy: ScanPolicy, obs: Any, report: TickReport) -> None:
@@ -640,6 +693,7 @@ __all__ = [
     "load_or_calibrate",
     "load_scan_model",
     "load_segmenter",
+    "plane_error_split",
     "resolve_enbip",
     "run_calibration",
     "run_scan",

@@ -4,7 +4,10 @@ hand-guiding mode.
 The gizmo pose is a *target*; every tick the probe is commanded one bounded step towards it
 (translation and rotation rate-limited), so a fast drag never becomes a jump and the IK is
 always seeded next to the current joints. Admittance control (Eqs. 19–20, inside the rig)
-holds the contact force along the probe axis while the hand slides the probe.
+holds the contact force along the probe axis while the hand slides the probe: the gizmo's
+height along the probe axis is not the skin's, so a rig that follows target heights is told to
+carry its admittance offset over every command (`learner.rig.AdmittanceRebase`), and its
+integral term follows the skin's slope (issue 14).
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from typing import Any
 
 import numpy as np
 import viser.transforms as vtf
+
+from learner.rig import AdmittanceRebase
 
 
 @dataclass(frozen=True)
@@ -100,6 +105,8 @@ class GuideController:
             T_now, target, max_dp_m=lim.speed_m_s * lim.dt_s, max_dr_rad=lim.turn_rad_s * lim.dt_s
         )
         try:
+            if self._admittance_on and isinstance(rig, AdmittanceRebase):
+                rig.rebase_admittance()
             rig.command_pose(T_cmd)
         except Exception as exc:  # unreachable or malformed: hold and tell the person
             self.last_error = str(exc)
