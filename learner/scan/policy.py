@@ -68,7 +68,12 @@ class ScanConfig:
             compression), so 0.025 left no margin: measured minima along the path were
             0.018–0.024 and some scans never switched. 0.04 is about two waypoints (2 mm) early.
         omega: diagonal of Ω (paper: identity).
-        force_n: desired contact force F_d of the admittance controller (paper: 14 N).
+        force_n: desired contact force F_d of the admittance controller (paper: 14 N). The
+            rig regulates it (`sim.admittance`); at the S1 → S2 switch the policy asks a rig
+            that can (`learner.rig.AdmittanceRebase`) to carry its admittance offset over,
+            because S1's waypoints carry the point cloud's skin heights and S2's targets the
+            demos' pressed heights, ≈ 11 mm deeper: with target heights as feed-forward and no
+            rebase the force hit the ceiling within three ticks of the switch (issue 14).
         force_ceiling_n: protective stop above this contact force.
         max_step_m: largest translation commanded per tick (80 mm/s at 20 Hz).
         max_rot_step_deg: largest rotation commanded per tick.

@@ -524,12 +524,8 @@ def run_scan(
             session=session,
             trace=trace if keep_trace else None,
         )
-        return replace(
-            report_out,
-            outcome=outcome,
-            message=message,
-            **_force_plane_figures(result, rig, s2_forces, forces, cfg.force_n),
-        )
+        report_out = _with_force_plane(report_out, result, rig, s2_forces, forces, cfg.force_n)
+        return replace(report_out, outcome=outcome, message=message)
     finally:
         if rec is not None:
             rec.abort()
@@ -576,25 +572,36 @@ SWITCH_WINDOW_TICKS = 40  # 2 s at 20 Hz
 STEADY_SKIP_TICKS = 20  # S2's first second
 
 
-def _force_plane_figures(
-    result: ScanResult, rig: Any, s2_forces: list[float], forces: list[float], force_n: float
-) -> dict[str, float]:
-    """The issue-14 figures of one scan (see the `ScanReport` fields)."""
-    out: dict[str, float] = {"force_target_n": float(force_n)}
+def _with_force_plane(
+    report: ScanReport,
+    result: ScanResult,
+    rig: Any,
+    s2_forces: list[float],
+    forces: list[float],
+    force_n: float,
+) -> ScanReport:
+    """The report with the issue-14 figures of the scan (see the `ScanReport` fields)."""
+    axial = lateral = mean = std = step = math.nan
     if result.T_base_probe_final is not None:
         axial, lateral = plane_error_split(
             result.T_base_probe_final, rig.phantom.standard_plane_base()
         )
-        out["plane_error_axial_mm"], out["plane_error_lateral_mm"] = axial, lateral
     st = np.asarray(s2_forces[STEADY_SKIP_TICKS:], dtype=float)
     if st.size:
-        out["force_s2_steady_mean_n"] = float(st.mean())
-        out["force_s2_steady_std_n"] = float(st.std())
+        mean, std = float(st.mean()), float(st.std())
     k = result.stage_switch_tick
     if 0 <= k < len(forces):
         window = np.asarray(forces[k : k + SWITCH_WINDOW_TICKS + 1], dtype=float)
-        out["force_switch_step_n"] = float(np.max(np.abs(window - forces[k])))
-    return out
+        step = float(np.max(np.abs(window - forces[k])))
+    return replace(
+        report,
+        plane_error_axial_mm=axial,
+        plane_error_lateral_mm=lateral,
+        force_s2_steady_mean_n=mean,
+        force_s2_steady_std_n=std,
+        force_switch_step_n=step,
+        force_target_n=float(force_n),
+    )
 
 
 def _trace_tick(trace: ScanTrace, policy: ScanPolicy, obs: Any, report: TickReport) -> None:

@@ -1,0 +1,75 @@
+"""Issue 14 in the scan reports: the plane error split, S2's steady force, the switch step,
+Fig. 10 with S1 / switch / S2, and the paper's controller still selectable for comparison."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _scan_setup import record_fast_demos
+
+from server.cli import main
+from server.pipelines.evaluate_scan import admittance_config, evaluate
+from server.pipelines.scan_runner import plane_error_split
+from sim.phantom import Phantom
+
+
+def test_plane_error_split_is_along_the_plane_axis_and_across_it() -> None:
+    plane = Phantom("B").standard_plane_base()
+    z = plane[:3, 2]
+    across = np.cross(z, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    T = plane.copy()
+    T[:3, 3] += 0.0012 * z - 0.0005 * across
+    axial, lateral = plane_error_split(T, plane)
+    assert axial == pytest.approx(1.2) and lateral == pytest.approx(0.5)
+    assert math.hypot(axial, lateral) == pytest.approx(
+        np.linalg.norm(T[:3, 3] - plane[:3, 3]) * 1e3
+    )
+    assert plane_error_split(plane, plane) == (0.0, 0.0)
+
+
+def test_admittance_choice_is_checked() -> None:
+    assert admittance_config("paper").z_reference == "held"
+    assert admittance_config("ours").z_reference == "target"
+    from server.errors import InvalidArgument
+
+    with pytest.raises(InvalidArgument, match="--admittance"):
+        admittance_config("pid")
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scan-force")
+    record_fast_demos(root, count=8)
+    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
+    return root
+
+
+@pytest.mark.slow
+def test_force_and_plane_columns_and_fig10_against_the_paper_controller(data, tmp_path) -> None:
+    reports = {}
+    for name in ("ours", "paper"):
+        out = tmp_path / name
+        reports[name] = evaluate(
+            data, strategies=["A"], runs=1, out=out, fig11=False, seg_model="truth",
+            admittance=name,
+        )  # fmt: skip
+        assert (out / "fig10_force_s1_s2.png").is_file()
+        assert "switch step (N)" in (out / "report.md").read_text()
+    ours = reports["ours"]["runs_detail"]["A"][0]
+    paper = reports["paper"]["runs_detail"]["A"][0]
+    for run in (ours, paper):
+        assert run["success"], run["message"]
+        split = math.hypot(run["plane_error_axial_mm"], run["plane_error_lateral_mm"])
+        assert split == pytest.approx(run["plane_error_mm"], rel=1e-6)
+        assert run["force_target_n"] == 14.0 and run["force_max_n"] < 20.0
+    # ours: on the target in S2, no step at the switch; the paper's law keeps its sliding error
+    assert abs(ours["force_s2_steady_mean_n"] - 14.0) < 0.1
+    assert ours["force_s2_steady_std_n"] < 0.3 and ours["force_switch_step_n"] < 2.0
+    assert paper["force_s2_steady_mean_n"] - 14.0 > 0.15
+    # the ground truth agrees with the physics: a scan ends on the plane along the axis
+    assert abs(ours["plane_error_axial_mm"]) < 1.0
+    row = reports["ours"]["table3"]["A"]
+    assert row["force_switch_step_max_n"] == pytest.approx(ours["force_switch_step_n"])
