@@ -73,3 +73,35 @@ def test_force_and_plane_columns_and_fig10_against_the_paper_controller(data, tm
     assert abs(ours["plane_error_axial_mm"]) < 1.0
     row = reports["ours"]["table3"]["A"]
     assert row["force_switch_step_max_n"] == pytest.approx(ours["force_switch_step_n"])
+
+
+def test_hand_guiding_carries_the_admittance_offset_over_each_command() -> None:
+    from types import SimpleNamespace
+
+    from server.studio.guide import GuideController
+
+    calls: list[str] = []
+
+    class Rig:
+        def set_admittance(self, enabled: bool, *, force_n: float = 14.0) -> None:
+            calls.append(f"admittance {enabled}")
+
+        def rebase_admittance(self) -> None:
+            calls.append("rebase")
+
+        def command_pose(self, T: np.ndarray) -> None:
+            calls.append("command")
+
+        def stop(self) -> None:
+            calls.append("stop")
+
+    guide = GuideController()
+    T = np.eye(4)
+    target = T.copy()
+    target[:3, 3] += [0.01, 0.0, -0.005]  # the gizmo's height is not the skin's
+    guide.set_target(target)
+    guide.before_tick(Rig(), SimpleNamespace(in_contact=False, T_base_probe=T))
+    assert calls == ["command"]  # in the air: no admittance, nothing to carry over
+    calls.clear()
+    guide.before_tick(Rig(), SimpleNamespace(in_contact=True, T_base_probe=T))
+    assert calls == ["admittance True", "rebase", "command"]
