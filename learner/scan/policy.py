@@ -78,6 +78,11 @@ class ScanConfig:
         max_step_m: largest translation commanded per tick (80 mm/s at 20 Hz).
         max_rot_step_deg: largest rotation commanded per tick.
         s1_spacing_m: waypoint spacing on the skin (one waypoint per tick: 20 mm/s).
+        s1_height_window_m: moving-average window of the waypoint heights along the path. The
+            rig follows them as feed-forward, so their noise is force: with 9 mm the point
+            cloud's height error, after the admittance's slow correction, was ±0.25 mm and S1's
+            force 14.0 ± 0.55 N (dips to 13.0 N); 3 cm leaves ±0.09 mm, and the skin's
+            curvature along the path costs < 0.1 mm of bias.
         approach_height_m: start of the approach above the first waypoint.
         approach_step_m: descent per tick while approaching (30 mm/s).
         approach_max_depth_m: give up (no contact) this far below the planned skin point.
@@ -119,6 +124,7 @@ class ScanConfig:
     max_step_m: float = 0.004
     max_rot_step_deg: float = 2.0
     s1_spacing_m: float = 0.001
+    s1_height_window_m: float = 0.03
     approach_height_m: float = 0.03
     approach_step_m: float = 0.0015
     approach_max_depth_m: float = 0.03
@@ -354,6 +360,7 @@ class ScanPolicy:
                 self.landmarks,
                 R_W_probe,
                 spacing_m=self.config.s1_spacing_m,
+                smooth=max(1, round(self.config.s1_height_window_m / self.config.s1_spacing_m)),
             )
         except PathOffPhantom as exc:
             raise _Stop(Outcome.PATH_OFF_PHANTOM, str(exc)) from None
