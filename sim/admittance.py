@@ -57,8 +57,10 @@ class AdmittanceConfig:
         force_n: F_d.
         max_speed_m_s: bound of |v| (safety).
         z_reference: the reading of Eq. (20), see the module docstring (paper: "held").
-            "target" regulated 14.0 ± 0.05 N sliding at 1 cm/s where "held" left the
-            D_a·u·slope error (steady S2 14.5 ± 0.6 N in the scans of issue 14).
+            Sliding 7 cm up the 10–15 % midline slope at 1 cm/s, "target" (with the rest
+            below) held 14.02 ± 0.04 N where "held" left the D_a·u·slope error, 14.68 N; in
+            `evaluate scan` S2's steady force went from 14.28–14.41 ± 0.46–0.63 N to
+            13.97–13.98 ± 0.08–0.13 N (placements A, B and two untaught ones).
         integral_gain_per_s: K_i of the integral term (paper: 0).
         integral_band_n: the integral runs only while |F_ref − F_z| is below this.
         integral_limit_n: clamp of K_i ∫e (anti-windup).
