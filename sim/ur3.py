@@ -23,6 +23,13 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 
+from sim.probe_geometry import (
+    FT_SENSOR_LENGTH_M,
+    FT_SENSOR_RADIUS_M,
+    PROBE_FACE_WIDTH_M,
+    PROBE_LENGTH_M,
+)
+
 JOINT_NAMES: tuple[str, ...] = (
     "shoulder_pan_joint",
     "shoulder_lift_joint",
@@ -44,12 +51,6 @@ DH_D = np.array([0.1519, 0.0, 0.0, 0.11235, 0.08535, 0.0819])
 DH_A = np.array([0.0, -0.24365, -0.21325, 0.0, 0.0, 0.0])
 DH_ALPHA = np.array([math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0])
 
-FT_SENSOR_LENGTH_M = 0.03  # ATI Mini40-like sensor between flange and probe
-FT_SENSOR_RADIUS_M = 0.02
-PROBE_LENGTH_M = 0.12  # sensor face to probe face
-PROBE_FACE_RADIUS_M = 0.05  # curvature of the convex face (about probe y)
-PROBE_FACE_WIDTH_M = 0.06  # aperture along probe x
-PROBE_FACE_ELEVATION_M = 0.014  # footprint along probe y
 
 T_flange_probe = np.eye(4)
 T_flange_probe[2, 3] = FT_SENSOR_LENGTH_M + PROBE_LENGTH_M

@@ -13,6 +13,8 @@ Safety is part of the policy, checked every tick:
 * contact-force ceiling (default 25 N) → protective stop;
 * every command is limited to a maximum translation and rotation per tick;
 * targets in contact stages must lie in a workspace box around the phantom (in W);
+* S1 → S2: a rig that supports it (`learner.rig.AdmittanceRebase`) carries its admittance
+  offset over the change from S1's skin heights to S2's pressed demo heights (no force step);
 * contact lost in S2: the target is held (the admittance controller presses back in) and the
   scan stops if contact is not re-established within ``lost_contact_ticks``;
 * a target the rig refuses (IK failure, malformed) → stop.
@@ -37,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from learner.frames import invert_pose
 from learner.image_state import NOT_VISIBLE, image_state
 from learner.manifold import quat_from_matrix
-from learner.rig import Rig, RigObservation
+from learner.rig import AdmittanceRebase, Rig, RigObservation
 from learner.rotations import angle_between_rad
 from learner.scan.outcome import Outcome, ScanResult, Stage, TickReport
 from learner.scan.s1 import (
@@ -67,11 +69,21 @@ class ScanConfig:
             compression), so 0.025 left no margin: measured minima along the path were
             0.018–0.024 and some scans never switched. 0.04 is about two waypoints (2 mm) early.
         omega: diagonal of Ω (paper: identity).
-        force_n: desired contact force F_d of the admittance controller (paper: 14 N).
+        force_n: desired contact force F_d of the admittance controller (paper: 14 N). The
+            rig regulates it (`sim.admittance`); at the S1 → S2 switch the policy asks a rig
+            that can (`learner.rig.AdmittanceRebase`) to carry its admittance offset over,
+            because S1's waypoints carry the point cloud's skin heights and S2's targets the
+            demos' pressed heights, ≈ 11 mm deeper: with target heights as feed-forward and no
+            rebase the force hit the ceiling within three ticks of the switch.
         force_ceiling_n: protective stop above this contact force.
         max_step_m: largest translation commanded per tick (80 mm/s at 20 Hz).
         max_rot_step_deg: largest rotation commanded per tick.
         s1_spacing_m: waypoint spacing on the skin (one waypoint per tick: 20 mm/s).
+        s1_height_window_m: moving-average window of the waypoint heights along the path. The
+            rig follows them as feed-forward, so their noise is force: with 9 mm the point
+            cloud's height error, after the admittance's slow correction, was ±0.25 mm and S1's
+            force 14.0 ± 0.55 N (dips to 13.0 N); 3 cm leaves ±0.09 mm, and the skin's
+            curvature along the path costs < 0.1 mm of bias.
         approach_height_m: start of the approach above the first waypoint.
         approach_step_m: descent per tick while approaching (30 mm/s).
         approach_max_depth_m: give up (no contact) this far below the planned skin point.
@@ -113,6 +125,7 @@ class ScanConfig:
     max_step_m: float = 0.004
     max_rot_step_deg: float = 2.0
     s1_spacing_m: float = 0.001
+    s1_height_window_m: float = 0.03
     approach_height_m: float = 0.03
     approach_step_m: float = 0.0015
     approach_max_depth_m: float = 0.03
@@ -348,6 +361,7 @@ class ScanPolicy:
                 self.landmarks,
                 R_W_probe,
                 spacing_m=self.config.s1_spacing_m,
+                smooth=max(1, round(self.config.s1_height_window_m / self.config.s1_spacing_m)),
             )
         except PathOffPhantom as exc:
             raise _Stop(Outcome.PATH_OFF_PHANTOM, str(exc)) from None
@@ -435,6 +449,10 @@ class ScanPolicy:
                 lookahead=cfg.lookahead_steps,
                 min_progress=cfg.min_progress_steps,
             )
+            if isinstance(self.rig, AdmittanceRebase):
+                # S2's targets carry the demos' pressed heights, S1's the point cloud's skin
+                # heights: the rig's admittance offset is carried over, not added on top.
+                self.rig.rebase_admittance()
             self._enter(Stage.S2)
             return self._report(
                 obs,

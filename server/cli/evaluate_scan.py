@@ -40,6 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-fig11", action="store_true", help="skip the extra placement-B scan of Fig. 11"
     )
+    parser.add_argument(
+        "--admittance",
+        choices=("ours", "paper"),
+        default="ours",
+        help="force controller: 'ours' (feed-forward, rebased at the switch, integral term, "
+        "force-rate limit; default) or 'paper' (Eqs. 19-20 as printed, for comparison)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="report folder")
 
 
@@ -59,6 +66,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             seed=args.seed,
             fig11=not args.no_fig11,
             out=args.out,
+            admittance=args.admittance,
         )
 
     def show(fraction: float, message: str) -> None:

@@ -41,6 +41,12 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
         "--breathing-period", type=float, default=4.0, metavar="S", help="respiratory period"
     )
     p.add_argument("--seed", type=int, default=0, help="seeds every noise source of the run")
+    p.add_argument(
+        "--admittance",
+        choices=("ours", "paper"),
+        default="ours",
+        help="force controller: 'ours' (default) or 'paper' (Eqs. 19-20 as printed)",
+    )
     p.add_argument("--recalibrate", action="store_true", help="re-run the hand-eye calibration")
     p.add_argument("--no-record", action="store_true", help="do not record the scan as a session")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
@@ -72,6 +78,7 @@ def _run(args: argparse.Namespace) -> int:
             record=not args.no_record,
             recalibrate=args.recalibrate,
             seg_model=args.seg_model,
+            admittance=args.admittance,
         )
     if config.record:
         salvage_sessions(args.data)

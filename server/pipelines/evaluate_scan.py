@@ -88,9 +88,61 @@ def summarise(reports: Sequence[ScanReport]) -> dict[str, Any]:
         "force_steady_std_n": force_std[0],
         "force_max_n": max((r.force_max_n for r in reports), default=math.nan),
         "realtime_factor_mean": _nan_stats([r.realtime_factor for r in reports])[0],
+        **force_plane_summary(reports),
         "outcomes": outcomes,
         "sessions": [r.session for r in reports],
     }
+
+
+def force_plane_summary(reports: Sequence[ScanReport]) -> dict[str, Any]:
+    """The force and plane columns: S2's steady force, the switch step, the plane error split.
+
+    Forces over every run that reached S2; plane errors over the successful runs.
+    """
+    ok = [r for r in reports if r.success]
+    s2 = [r for r in reports if math.isfinite(r.force_s2_steady_mean_n)]
+    mean = [r.force_s2_steady_mean_n for r in s2]
+    return {
+        "force_s2_steady_mean_n": _nan_stats(mean)[0],
+        "force_s2_steady_mean_worst_n": max(mean, key=lambda f: abs(f - 14.0), default=math.nan),
+        "force_s2_steady_std_n": _nan_stats([r.force_s2_steady_std_n for r in s2])[0],
+        "force_s2_steady_std_max_n": max((r.force_s2_steady_std_n for r in s2), default=math.nan),
+        "force_switch_step_max_n": max(
+            (r.force_switch_step_n for r in reports if math.isfinite(r.force_switch_step_n)),
+            default=math.nan,
+        ),
+        "plane_error_axial_mm_mean": _nan_stats([r.plane_error_axial_mm for r in ok])[0],
+        "plane_error_lateral_mm_mean": _nan_stats([r.plane_error_lateral_mm for r in ok])[0],
+    }
+
+
+def force_plane_markdown(table: dict[str, dict[str, Any]]) -> list[str]:
+    """The force and plane table: contact force in S2 and at the switch, plane error split."""
+    lines = [
+        "",
+        "| Strategy | S2 steady force (N), mean / worst run | S2 std (N), mean / max "
+        "| max force (N) | switch step (N) | plane error along axis / across skin (mm) "
+        "| plane error max (mm / °) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s, row in table.items():
+        lines.append(
+            f"| {s} | {_fmt(row['force_s2_steady_mean_n'], '.3f')} / "
+            f"{_fmt(row['force_s2_steady_mean_worst_n'], '.3f')} | "
+            f"{_fmt(row['force_s2_steady_std_n'], '.3f')} / "
+            f"{_fmt(row['force_s2_steady_std_max_n'], '.3f')} | "
+            f"{_fmt(row['force_max_n'], '.2f')} | {_fmt(row['force_switch_step_max_n'], '.2f')} | "
+            f"{_fmt(row['plane_error_axial_mm_mean'], '+.2f')} / "
+            f"{_fmt(row['plane_error_lateral_mm_mean'], '.2f')} | "
+            f"{_fmt(row['plane_error_mm_max'], '.2f')} / "
+            f"{_fmt(row['plane_error_deg_max'], '.2f')} |"
+        )
+    lines += [
+        "",
+        "S2 steady = S2 in contact after its first second; switch step = the largest change of "
+        "the filtered force in the 2 s after S1 → S2; along axis is + when deeper than the plane.",
+    ]
+    return lines
 
 
 def _fmt(v: Any, spec: str = ".4f") -> str:
@@ -103,7 +155,8 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "",
         f"Model `{meta['model']}`, placement {meta['placement']}, breathing "
         f"{meta['breathing_mm']} mm / {meta['breathing_period_s']} s, J = {meta['runs']} runs "
-        f"per strategy (seeds {meta['seed']}…{meta['seed'] + meta['runs'] - 1}).",
+        f"per strategy (seeds {meta['seed']}…{meta['seed'] + meta['runs'] - 1}), force "
+        f"controller {meta.get('admittance', 'ours')}.",
         "",
         "| Strategy | e_p (m) | e_q (rad) | inference steps | successes | enBIP step, median (ms) "
         "| plane error (mm / °) | steady force (N) |",
@@ -124,6 +177,7 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "Paper (Table 3): A 0.0024 m / 0.0153 rad / 244 ± 12 / 10 of 10; B 0.0012 / 0.0091 / "
         "303 ± 6 / 10; C 0.0046 / 0.0295 / 170 ± 13 / 10; D 0.0041 / 0.0255 / 175 ± 26 / 8; "
         "force 13.92 ± 0.32 N at 14 N.",
+        *force_plane_markdown(table),
         "",
         "e_p, e_q, steps and plane errors over the successful runs; success = φ ≥ 0.98 without a "
         "stop and the final pose within 5 mm / 5° of the ground-truth standard plane.",
@@ -147,6 +201,7 @@ class EvaluateScanConfig:
         placement, breathing_mm, breathing_period_s, model, seg_model: as in
             `ScanRunConfig`, for every run.
         fig11: add one scan at the other placement (A or B) for Fig. 11.
+        admittance: the force controller, `ours` or `paper` (see `ScanRunConfig`).
         out: report folder (default `<data>/reports/scan-<UTC time>/`).
 
     Raises:
@@ -163,6 +218,7 @@ class EvaluateScanConfig:
     seed: int = 0
     fig11: bool = True
     out: Path | None = None
+    admittance: str = "ours"
 
     def __post_init__(self) -> None:
         if self.runs < 1:
@@ -187,6 +243,7 @@ class EvaluateScanConfig:
             seed=self.seed + run,
             seg_model=self.seg_model,
             keep_trace=True,
+            admittance=self.admittance,
         )
 
 
@@ -252,6 +309,7 @@ def evaluate_scans(
         "breathing_period_s": config.breathing_period_s,
         "runs": config.runs,
         "seed": config.seed,
+        "admittance": config.admittance,
     }
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     out = config.out or data.report(f"scan-{stamp}")

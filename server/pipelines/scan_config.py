@@ -7,7 +7,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -80,6 +80,10 @@ class ScanRig(Rig, Protocol):
 # ---- what one scan is asked to do ----------------------------------------------------------------
 
 
+# Force controllers a scan can run with (`ScanRunConfig.admittance`).
+ADMITTANCE_CHOICES = ("ours", "paper")
+
+
 @dataclass(frozen=True)
 class ScanRunConfig:
     """The options of one scan, validated once on construction.
@@ -98,6 +102,9 @@ class ScanRunConfig:
         seg_threads: torch threads of the segmentation network (see
             `scan_runner.load_segmenter`).
         keep_trace: keep per-tick series in the report (for figures).
+        admittance: the force controller of a fresh rig: `ours` (feed-forward, offset carried
+            over at the S1 -> S2 switch, integral term, force-rate limit) or `paper`
+            (Eqs. 19-20 as printed, for comparison); see `sim.admittance.AdmittanceConfig`.
         policy: scan parameters (default: the paper's, with `strategy`).
 
     Raises:
@@ -115,6 +122,7 @@ class ScanRunConfig:
     seg_model: str | None = None
     seg_threads: int = 1
     keep_trace: bool = False
+    admittance: str = "ours"
     policy: ScanConfig | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -136,6 +144,17 @@ class ScanRunConfig:
             raise BadArgument(f"seed must lie in [0, 2^31), got {self.seed}")
         if self.seg_threads < 1:
             raise BadArgument(f"segmentation threads must be at least 1, got {self.seg_threads}")
+        if self.admittance not in ADMITTANCE_CHOICES:
+            raise BadArgument(
+                f"force controller must be one of {', '.join(ADMITTANCE_CHOICES)}, "
+                f"got {self.admittance!r}"
+            )
+
+    def admittance_config(self) -> Any:
+        """The rig's `sim.admittance.AdmittanceConfig` for `admittance`."""
+        from sim.admittance import AdmittanceConfig
+
+        return AdmittanceConfig.paper() if self.admittance == "paper" else AdmittanceConfig()
 
     def scan_config(self) -> ScanConfig:
         """The policy's parameters, with this run's strategy."""

@@ -236,6 +236,13 @@ class ScanReport:
     calibration_error_mm: float
     calibration_error_deg: float
     session: str
+    # The plane error split, S2's steady force and the force step at the switch.
+    plane_error_axial_mm: float = math.nan  # along the plane pose's probe axis, + deeper
+    plane_error_lateral_mm: float = math.nan  # across the skin (perpendicular to that axis)
+    force_s2_steady_mean_n: float = math.nan  # S2 in contact, after its first second
+    force_s2_steady_std_n: float = math.nan
+    force_switch_step_n: float = math.nan  # max |F - F(switch)| over the 2 s after the switch
+    force_target_n: float = math.nan  # F_d
     trace: ScanTrace | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
@@ -334,6 +341,7 @@ def run_scan(
             seed=opts.seed,
             breathing_amplitude_mm=opts.breathing_mm,
             breathing_period_s=opts.breathing_period_s,
+            admittance=opts.admittance_config(),
         )
     # Compile / load the enBIP step kernel now, so the scan's per-step times are honest.
     scan_model.enbip.start(rng=0).step(np.zeros(scan_model.enbip.n_dims))
@@ -456,6 +464,7 @@ def run_scan(
             session=session,
             trace=trace if opts.keep_trace else None,
         )
+        report_out = _with_force_plane(report_out, result, rig, s2_forces, forces, cfg.force_n)
         if progress is not None:
             progress(1.0, f"{outcome}: {message}")
         return replace(report_out, outcome=outcome, message=message)
@@ -487,6 +496,54 @@ def _plane_error(result: ScanResult, rig: ScanRig) -> tuple[float, float]:
     if result.T_base_probe_final is None:
         return math.nan, math.nan
     return pose_error(result.T_base_probe_final, rig.phantom.standard_plane_base())
+
+
+def plane_error_split(T_base_probe: np.ndarray, T_plane: np.ndarray) -> tuple[float, float]:
+    """(along-axis mm, across-skin mm) of a probe pose's position error to the plane pose.
+
+    Along-axis: the component along the plane pose's probe z (into the body), + when deeper
+    than the plane; across-skin: the norm of the rest.
+    """
+    d = np.asarray(T_base_probe[:3, 3] - T_plane[:3, 3], dtype=float)
+    z = np.asarray(T_plane[:3, 2], dtype=float)
+    axial = float(d @ z)
+    return axial * 1e3, float(np.linalg.norm(d - axial * z)) * 1e3
+
+
+SWITCH_WINDOW_TICKS = 40  # 2 s at 20 Hz
+STEADY_SKIP_TICKS = 20  # S2's first second
+
+
+def _with_force_plane(
+    report: ScanReport,
+    result: ScanResult,
+    rig: Any,
+    s2_forces: list[float],
+    forces: list[float],
+    force_n: float,
+) -> ScanReport:
+    """The report with the force and plane figures of the scan (see the `ScanReport` fields)."""
+    axial = lateral = mean = std = step = math.nan
+    if result.T_base_probe_final is not None:
+        axial, lateral = plane_error_split(
+            result.T_base_probe_final, rig.phantom.standard_plane_base()
+        )
+    st = np.asarray(s2_forces[STEADY_SKIP_TICKS:], dtype=float)
+    if st.size:
+        mean, std = float(st.mean()), float(st.std())
+    k = result.stage_switch_tick
+    if 0 <= k < len(forces):
+        window = np.asarray(forces[k : k + SWITCH_WINDOW_TICKS + 1], dtype=float)
+        step = float(np.max(np.abs(window - forces[k])))
+    return replace(
+        report,
+        plane_error_axial_mm=axial,
+        plane_error_lateral_mm=lateral,
+        force_s2_steady_mean_n=mean,
+        force_s2_steady_std_n=std,
+        force_switch_step_n=step,
+        force_target_n=float(force_n),
+    )
 
 
 def _trace_tick(
@@ -602,6 +659,7 @@ __all__ = [
     "load_or_calibrate",
     "load_scan_model",
     "load_segmenter",
+    "plane_error_split",
     "pose_error",
     "run_calibration",
     "run_scan",
