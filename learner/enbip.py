@@ -39,7 +39,7 @@ import json
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,11 +56,23 @@ __all__ = [
     "EnBIPError",
     "EnBIPRun",
     "Estimate",
+    "FilterName",
     "ModelFileError",
     "StepMethod",
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: ``"paper"``: the paper's constants (process noise q = 1e-8); ``"robust"``: the process noise
+#: from the demos' duration spread (see :meth:`EnBIP.velocity_process_noise`).
+FilterName = Literal["paper", "robust"]
+
+#: q of the paper's filter (Eq. 4).
+PAPER_PROCESS_NOISE = 1e-8
+#: ρ of the robust filter: over one mean demo length the phase velocity's random walk has the
+#: variance ρ·Var(φ̇_i) of the demos' own speeds (issue #13: ρ = 0 → synthetic phase MAE 0.018,
+#: 0.1 → 0.019, 1 → 0.022, the paper's fixed q = 1e-8 ≈ 27 → 0.031).
+ROBUST_VELOCITY_WANDER = 0.1
 
 FORMAT_NAME = "liverscan-enbip"
 FORMAT_VERSION = 1
@@ -171,6 +183,21 @@ class EnBIP:
         """The JSON metadata given to :meth:`fit` (a copy)."""
         return json.loads(json.dumps(self._metadata))
 
+    def velocity_process_noise(self, wander: float = ROBUST_VELOCITY_WANDER) -> float:
+        """q of Eq. (4) from the demos' duration spread: ``q = ρ · Var(φ̇_i) / T̄``.
+
+        With ``Q = q [[1/3, 1/2], [1/2, 1]]`` per step, φ̇ random-walks with variance ``q`` per
+        step, so over one mean demo length T̄ by ``ρ · Var(φ̇_i)``: the speed may drift within a
+        run by a fraction ρ of how much the demos' speeds differ. The paper's constant 1e-8 lets
+        it drift by about 27 times that on the synthetic problem (a third of the speed itself
+        over one demo), so the phase follows every local deviation of the observations.
+        """
+        return (
+            float(wander)
+            * float(np.var(self._fit.phase_velocities))
+            / float(np.mean(self._fit.lengths))
+        )
+
     def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mean and standard deviation over the demos' fitted trajectories, each ``(T, D)``.
 
@@ -189,7 +216,7 @@ class EnBIP:
         *,
         phase_mean: float = 0.01,
         phase_var: float = 1e-4,
-        process_noise: float = 1e-8,
+        process_noise: float | None = None,
         noise_scale: float = 1.0,
         unobserved_noise: float = 1e8,
         phase_lookahead: float | None = None,
@@ -197,6 +224,7 @@ class EnBIP:
         done_phase: float = 0.98,
         phase_spread_floor: float = 0.0,
         method: StepMethod = "fast",
+        filter: FilterName = "robust",
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
@@ -206,7 +234,9 @@ class EnBIP:
             phase_mean: mean of the initial phase distribution N(μ, σ²) (paper: 0.01).
             phase_var: its variance (paper: 1e-4).
             process_noise: q of the constant-velocity process noise
-                ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step.
+                ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step; None
+                takes the filter's: 1e-8 (``"paper"``) or :meth:`velocity_process_noise`
+                (``"robust"``).
             noise_scale: multiplies R_obs (the fit residual variances).
             unobserved_noise: an unobserved dimension gets the observation variance
                 ``unobserved_noise · (R_d + E[y_d²])``.
@@ -218,7 +248,15 @@ class EnBIP:
                 paper's filter, lets the spread collapse, after which the update can no longer
                 move the phase (see :class:`EnBIPRun`).
             method: ``"fast"`` or ``"reference"`` step implementation (same results).
+            filter: ``"paper"`` (the paper's constants, for ablations) or ``"robust"``
+                (default; process noise from the demos, see NOTATION.md "Departures").
         """
+        if filter not in ("paper", "robust"):
+            raise EnBIPError(f"filter must be 'paper' or 'robust', got {filter!r}")
+        if process_noise is None:
+            process_noise = (
+                PAPER_PROCESS_NOISE if filter == "paper" else self.velocity_process_noise()
+            )
         return EnBIPRun(
             self,
             observed=observed,

@@ -8,17 +8,24 @@ the two, and the phase error of the estimate against the known true phase.
 
 The random normals of NOISE_BLOCK steps are drawn in one generator call, so one step in
 NOISE_BLOCK is slower: the mean includes that cost, the median mostly does not.
+
+With ``--accuracy`` it measures the phase instead of the time (issue #13,
+:mod:`learner.enbip_accuracy`): phase MAE and one-step prediction errors of the paper's filter
+and of the robust one on (a) seeded synthetic problems with time-warped demos and (b), with
+``--loo``, leave-one-out on the root's recorded demo sessions (image states as recorded).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from learner.enbip import NOISE_BLOCK, EnBIP
+from learner.enbip_accuracy import default_fitter
 from learner.synthetic import SyntheticTask
 from server.cli.bench import timing_summary
 
@@ -32,6 +39,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--reference-runs", type=int, default=2, help="runs of the reference step (default 2)"
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--accuracy",
+        action="store_true",
+        help="measure phase MAE and prediction errors (paper vs robust filter) instead of time",
+    )
+    parser.add_argument(
+        "--problems", type=int, default=3, help="--accuracy: synthetic problems (default 3)"
+    )
+    parser.add_argument(
+        "--filter-seeds", type=int, default=3, help="--accuracy: filter seeds per run (default 3)"
+    )
+    parser.add_argument(
+        "--hold",
+        type=float,
+        default=0.0,
+        help="--accuracy: fraction of each synthetic demo holding its end (default 0)",
+    )
+    parser.add_argument(
+        "--loo",
+        action="store_true",
+        help="--accuracy: also leave-one-out on the good demo sessions of --data",
+    )
+    parser.add_argument(
+        "--loo-demos",
+        type=int,
+        default=0,
+        help="--accuracy: fit leave-one-out on the first this many demos (default: all)",
+    )
 
 
 def _run(
@@ -54,7 +89,62 @@ def _run(
     return wall, cpu, estimates
 
 
+def accuracy(args: argparse.Namespace) -> dict[str, Any]:
+    """Phase MAE and one-step prediction errors, paper filter vs robust (issue #13)."""
+    from learner.enbip_accuracy import leave_one_out_accuracy, synthetic_accuracy
+
+    result: dict[str, Any] = {"synthetic_warp": 0.3, "synthetic_hold": args.hold}
+    fitter = default_fitter(n_basis=args.basis)
+    for name in ("paper", "robust"):
+        t0 = time.perf_counter()
+        acc = synthetic_accuracy(
+            problems=args.problems,
+            filter_seeds=args.filter_seeds,
+            n_demos=args.demos,
+            n_dims=args.dims,
+            hold=args.hold,
+            fitter=fitter,
+            start_options={"filter": name},
+            seed=args.seed,
+        )
+        result.update(acc.as_dict(f"synthetic_{name}_"))
+        result[f"synthetic_{name}_s"] = time.perf_counter() - t0
+    if args.loo:
+        demos = _recorded_demos(Path(args.data))
+        if args.loo_demos:
+            demos = demos[: args.loo_demos]
+        result["loo_demos"] = len(demos)
+        for name in ("paper", "robust"):
+            acc = leave_one_out_accuracy(
+                demos,
+                strategies=("A", "B", "C"),
+                filter_seeds=args.filter_seeds,
+                fitter=fitter,
+                start_options={"filter": name},
+            )
+            result.update(acc.as_dict(f"loo_{name}_"))
+    return result
+
+
+def _recorded_demos(data_root: Path) -> list[np.ndarray]:
+    """The good demo sessions' system states ``(T_i, 12)`` with their recorded image states."""
+    from server.errors import InvalidArgument
+    from server.pipelines.demos import demo_set
+    from server.pipelines.train_enbip import select_sessions
+
+    paths, include_bad = select_sessions(data_root, "good")
+    if len(paths) < 3:
+        raise InvalidArgument(
+            f"--data {data_root}: leave-one-out needs at least 3 good demo sessions, found "
+            f"{len(paths)}; run `liverscan demos generate --data {data_root}`"
+        )
+    ds = demo_set(paths, segmenter=None, include_bad=include_bad)
+    return [np.asarray(s, dtype=float) for s in ds.states]
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.accuracy:
+        return accuracy(args)
     rng = np.random.default_rng(args.seed)
     task = SyntheticTask.create(rng, n_dims=args.dims)
     demos = task.demos(rng, args.demos, 250, 350)

@@ -1,0 +1,72 @@
+"""Issue #13: the phase accuracy benchmark, the paper filter kept for the ablation."""
+
+import numpy as np
+import pytest
+
+from learner.enbip import PAPER_PROCESS_NOISE, EnBIP, EnBIPError
+from learner.enbip_accuracy import Accuracy, leave_one_out_accuracy, synthetic_accuracy
+from learner.synthetic import SyntheticTask
+
+
+def test_robust_filter_beats_the_paper_filter_on_time_warped_demos_with_idle_ends() -> None:
+    # Warped demos that hold their end for a fifth of the time (as the scan demos do): there the
+    # observations say nothing about the phase and only φ̇ carries it.
+    def accuracy(name: str) -> Accuracy:
+        return synthetic_accuracy(
+            problems=3, filter_seeds=1, tests=2, hold=0.2, start_options={"filter": name}
+        )
+
+    paper, robust = accuracy("paper"), accuracy("robust")
+    # measured: paper 0.0275, robust 0.0146
+    assert paper.phase_mae > 0.022 > 0.018 > robust.phase_mae
+    assert robust.runs == paper.runs == 24
+    # the one-step predictions stay about as good (measured +11 % and +6 %)
+    assert robust.pred_observed < 1.2 * paper.pred_observed
+    assert robust.pred_unobserved < 1.2 * paper.pred_unobserved
+
+
+def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:
+    # Recorded with commit 503f658 (the paper's q = 1e-8 was then the only filter).
+    task = SyntheticTask.create(np.random.default_rng(7))
+    model = EnBIP.fit(task.demos(np.random.default_rng(8), 50, 250, 350), n_basis=15)
+    y, _ = task.demo(np.random.default_rng(21), 300)
+    run = model.start(rng=np.random.default_rng(5), filter="paper")
+    phase = [run.step(obs).phase for obs in y]
+    assert phase[99] == pytest.approx(0.331012122552437, rel=1e-9)
+    assert phase[199] == pytest.approx(0.6651103451769272, rel=1e-9)
+    assert sum(phase) == pytest.approx(150.00312257512672, rel=1e-12)
+    explicit = model.start(rng=np.random.default_rng(5), process_noise=PAPER_PROCESS_NOISE)
+    assert [explicit.step(obs).phase for obs in y] == phase
+
+
+def test_robust_process_noise_comes_from_the_demos_duration_spread() -> None:
+    task = SyntheticTask.create(np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    equal = EnBIP.fit([task.demo(rng, 200)[0] for _ in range(5)])
+    assert equal.velocity_process_noise() == 0.0  # one speed: nothing to wander
+    lengths = [150, 200, 250, 300]
+    model = EnBIP.fit([task.demo(rng, T)[0] for T in lengths])
+    speeds = 1.0 / np.array(lengths)
+    assert model.velocity_process_noise(1.0) == pytest.approx(np.var(speeds) / np.mean(lengths))
+    with pytest.raises(EnBIPError, match="filter must be 'paper' or 'robust'"):
+        model.start(filter="kalman")  # type: ignore[arg-type]
+
+
+def test_warped_demos_keep_their_ends_and_hold() -> None:
+    task = SyntheticTask.create(np.random.default_rng(0))
+    clean_end = task.clean(np.array([0.0, 1.0]), np.zeros(3))
+    y, phase = task.warped_demo(
+        np.random.default_rng(1), 200, warp=0.4, hold=0.25, style=np.zeros(3)
+    )
+    np.testing.assert_allclose(phase, np.linspace(0, 1, 200))
+    np.testing.assert_allclose(y[[0, -1]], clean_end, atol=5 * task.noise)
+    tail = y[int(0.8 * 200) :]
+    assert np.all(tail.std(axis=0) < 2 * task.noise)  # the held end does not move
+
+
+def test_leave_one_out_runs_every_fold() -> None:
+    task = SyntheticTask.create(np.random.default_rng(2))
+    demos = task.warped_demos(np.random.default_rng(3), 9, 120, 160)
+    acc = leave_one_out_accuracy(demos, strategies=("A", "B"), max_folds=3)
+    assert acc.runs == 6 and acc.phase_mae_runs.shape == (6,)
+    assert acc.phase_mae < 0.1 and np.isfinite(acc.pred_observed + acc.pred_unobserved)
