@@ -86,6 +86,8 @@ def summarise(reports: Sequence[ScanReport]) -> dict[str, Any]:
     return {
         "runs": len(reports),
         "successes": len(ok),
+        "phase_done": sum(1 for r in reports if r.phase_done),
+        "plane_reached": sum(1 for r in reports if r.plane_reached),
         "e_p_m": e_p,
         "e_q_rad": e_q,
         "steps_mean": steps[0],
@@ -138,11 +140,15 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         "force 13.92 ± 0.32 N at 14 N.",
         "",
         "e_p, e_q, steps and plane errors over the successful runs; success = φ ≥ 0.98 without a "
-        "stop and the final pose within 5 mm / 5° of the ground-truth standard plane.",
+        "stop (phase_done) and the final pose within 3 mm / 3° of the ground-truth standard "
+        "plane (plane_reached).",
         "",
     ]
     for s, row in table.items():
-        lines.append(f"- {s}: outcomes {row['outcomes']}")
+        lines.append(
+            f"- {s}: outcomes {row['outcomes']}; phase done {row['phase_done']}, plane reached "
+            f"{row['plane_reached']} of {row['runs']}"
+        )
     figs = meta.get("figures", [])
     if figs:
         lines += ["", "Figures: " + ", ".join(f"[{Path(f).name}]({Path(f).name})" for f in figs)]

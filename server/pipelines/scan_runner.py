@@ -5,7 +5,8 @@ hand-eye calibration, loads the enBIP and segmentation models, moves the arm to 
 pose near home, steps :class:`learner.scan.ScanPolicy` until it is done and records every tick
 (kind=scan, source=autonomous) with stage, phase, phase velocity, ξ error and commands.
 
-Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`):
+Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`),
+reported as its two parts `phase_done` and `plane_reached` (`success_parts`):
 the policy reached φ ≥ 0.98 in S2 without any stop, and the probe pose at that moment is within
 `PLANE_TOL_MM` of the simulator's ground-truth left-lobe longitudinal standard plane pose
 (`Phantom.standard_plane_base`, face centre pressed in at the working force) and within
@@ -44,8 +45,8 @@ from learner.scan import (
 )
 from server.errors import ServerError
 
-PLANE_TOL_MM = 5.0
-PLANE_TOL_DEG = 5.0
+PLANE_TOL_MM = 3.0
+PLANE_TOL_DEG = 3.0
 ENBIP_PREFIX = "enbip-"
 ENBIP_FILE = "model.npz"
 ENBIP_META = "meta.json"
@@ -277,6 +278,9 @@ class ScanReport:
     calibration_error_deg: float
     session: str
     trace: ScanTrace | None = field(default=None, repr=False, compare=False)
+    # The two parts of `success` (issue #13): which one failed when a scan fails.
+    phase_done: bool = False
+    plane_reached: bool = False
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -486,7 +490,8 @@ def run_scan(
         message = result.message if interrupted is None else interrupted.message
         session = ""
         plane_mm, plane_deg = _plane_error(result, rig)
-        success = bool(result.completed and plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
+        phase_done, plane_reached = success_parts(result, plane_mm, plane_deg)
+        success = phase_done and plane_reached
         if rec is not None:
             done = rec.finish(
                 outcome=SessionOutcome.GOOD if success else SessionOutcome.BAD,
@@ -513,7 +518,13 @@ def run_scan(
             session=session,
             trace=trace if keep_trace else None,
         )
-        return replace(report_out, outcome=outcome, message=message)
+        return replace(
+            report_out,
+            outcome=outcome,
+            message=message,
+            phase_done=phase_done,
+            plane_reached=plane_reached,
+        )
     finally:
         if rec is not None:
             rec.abort()
@@ -536,6 +547,18 @@ def _interrupted_result(policy: ScanPolicy, obs: Any) -> ScanResult:
         enbip_step_s=tuple(im.step_s) if im is not None else (),
         retracted=not bool(obs.in_contact),
     )
+
+
+def success_parts(result: ScanResult, plane_mm: float, plane_deg: float) -> tuple[bool, bool]:
+    """The two parts of `success`: ``(phase_done, plane_reached)``.
+
+    ``phase_done``: the phase estimate reached the done phase without a stop (outcome
+    COMPLETED); ``plane_reached``: the final probe pose is within `PLANE_TOL_MM` /
+    `PLANE_TOL_DEG` of the standard plane, whatever the outcome. A scan whose motion ended on
+    the plane with a short phase (END_REACHED) has ``plane_reached`` and not ``phase_done``.
+    """
+    plane_reached = bool(plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
+    return bool(result.completed), plane_reached
 
 
 def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:

@@ -62,6 +62,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="--accuracy: also leave-one-out on the good demo sessions of --data",
     )
     parser.add_argument(
+        "--loo-noise-scale",
+        type=float,
+        default=None,
+        help="--accuracy --loo: R_obs multiplier (default: the scan's observation_noise_scale)",
+    )
+    parser.add_argument(
         "--loo-demos",
         type=int,
         default=0,
@@ -113,14 +119,22 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
         demos = _recorded_demos(Path(args.data))
         if args.loo_demos:
             demos = demos[: args.loo_demos]
+        scale = args.loo_noise_scale
+        if scale is None:
+            from learner.scan.policy import ScanConfig
+
+            # R_obs from the fit residuals of smooth demos is far below the demo-to-demo
+            # mismatch; the scan scales it, and so does this (noise scale 1: MAE 0.13–0.2).
+            scale = ScanConfig().observation_noise_scale
         result["loo_demos"] = len(demos)
+        result["loo_noise_scale"] = scale
         for name in ("paper", "robust"):
             acc = leave_one_out_accuracy(
                 demos,
                 strategies=("A", "B", "C"),
                 filter_seeds=args.filter_seeds,
                 fitter=fitter,
-                start_options={"filter": name},
+                start_options={"filter": name, "noise_scale": scale},
             )
             result.update(acc.as_dict(f"loo_{name}_"))
     return result
