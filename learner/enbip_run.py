@@ -78,6 +78,7 @@ class EnBIPRun:
         done_phase: float,
         method: StepMethod,
         phase_spread_floor: float = 0.0,
+        min_members: int = 0,
     ) -> None:
         D, B, N_all = model.n_dims, model.n_basis, model.n_demos
         fit = model._fit
@@ -113,7 +114,10 @@ class EnBIPRun:
             if int(ensemble_size) != ensemble_size or not 2 <= ensemble_size <= N_all:
                 raise EnBIPError(f"ensemble_size must be an integer in [2, {N_all}]")
             members = np.sort(gen.choice(N_all, size=int(ensemble_size), replace=False))
-        N = int(members.size)
+        if int(min_members) != min_members or min_members < 0:
+            raise EnBIPError(f"min_members must be an integer >= 0, got {min_members}")
+        n_extra = max(int(min_members) - int(members.size), 0)
+        N = int(members.size) + n_extra
         L = 2 + B * D
 
         self._basis = model.basis
@@ -137,8 +141,11 @@ class EnBIPRun:
         # X₀ (Sec. 2.2.3): φ_0,i ~ N(μ, σ²) (reflected at 0), φ̇_0,i = 1/T_i, w_i.
         XT = np.empty((N, L))
         XT[:, 0] = np.abs(phase_mean + math.sqrt(phase_var) * gen.standard_normal(N))
-        XT[:, 1] = fit.phase_velocities[members]
-        XT[:, 2:] = fit.weights[members].transpose(0, 2, 1).reshape(N, B * D)
+        n_demo = N - n_extra
+        XT[:n_demo, 1] = fit.phase_velocities[members]
+        XT[:n_demo, 2:] = fit.weights[members].transpose(0, 2, 1).reshape(n_demo, B * D)
+        if n_extra:
+            XT[n_demo:, 1:] = _prior_members(XT[:n_demo, 1:], n_extra, gen)
         self._XT = XT
 
         # Random normals, one (N, 2 + D) slab per step, drawn NOISE_BLOCK steps at a time.
@@ -295,3 +302,20 @@ class EnBIPRun:
         ahead = xbar[1] if math.isnan(self._lookahead) else self._lookahead
         y_pre = reconstruct(w_bar, self._basis, [min(max(xbar[0] + ahead, 0.0), 1.0)])[0]
         return float(xbar[0]), float(xbar[1]), y_pre
+
+
+def _prior_members(demo_rows: FloatArray, n: int, gen: np.random.Generator) -> FloatArray:
+    """``n`` extra members ``[φ̇, w]`` drawn from the demos' prior, one value at a time.
+
+    Each entry is drawn from a normal with the demos' mean and variance of that entry
+    (independently: a diagonal prior). An ensemble of a few demos spans only their few
+    directions, and the Kalman update of Eq. (5) can only move the state within them, so a new
+    scan that differs from every demo in a direction they share is explained by a wrong phase
+    (issue #13: leave-one-out on 8 demos, phase MAE 0.053 -> 0.033, one-step prediction error
+    1.2 -> 0.36). Phase velocities are kept above a tenth of the slowest demo's.
+    """
+    mean = demo_rows.mean(axis=0)
+    std = demo_rows.std(axis=0, ddof=1) if demo_rows.shape[0] > 1 else np.zeros_like(mean)
+    extra = mean + std * gen.standard_normal((n, demo_rows.shape[1]))
+    np.maximum(extra[:, 0], 0.1 * float(demo_rows[:, 0].min()), out=extra[:, 0])
+    return extra
