@@ -43,6 +43,7 @@ from learner.scan import (
     calibrate,
     calibration_poses,
 )
+from learner.scan.progress import MeanPathProgress
 from server.errors import ServerError
 
 PLANE_TOL_MM = 3.0
@@ -281,6 +282,9 @@ class ScanReport:
     # The two parts of `success` (issue #13): which one failed when a scan fails.
     phase_done: bool = False
     plane_reached: bool = False
+    # |s(φ̄) − s(probe)| along the demos' mean path, mean over S2 and at its last tick (#13).
+    phase_error_mean: float = math.nan
+    phase_error_final: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -431,6 +435,8 @@ def run_scan(
                 durable=False,
             )
         trace = ScanTrace()
+        s2_phase: list[float] = []  # φ̄ and the body position in W of every S2 tick (#13)
+        s2_p_W: list[np.ndarray] = []
         forces: list[float] = []
         steady: list[float] = []
         s2_forces: list[float] = []
@@ -473,6 +479,10 @@ def run_scan(
                 rec.on_tick(obs, **extra)
             if keep_trace:
                 _trace_tick(trace, policy, obs, report)
+            im = policy.imitation
+            if report.stage is Stage.S2 and im is not None and math.isfinite(report.phase):
+                s2_phase.append(report.phase)
+                s2_p_W.append(im.state(np.zeros(6), obs.T_base_probe)[6:9])
             if on_tick is not None:
                 try:
                     on_tick(obs, report)
@@ -518,12 +528,15 @@ def run_scan(
             session=session,
             trace=trace if keep_trace else None,
         )
+        phase_err = phase_errors(scan_model, s2_phase, s2_p_W)
         return replace(
             report_out,
             outcome=outcome,
             message=message,
             phase_done=phase_done,
             plane_reached=plane_reached,
+            phase_error_mean=phase_err[0],
+            phase_error_final=phase_err[1],
         )
     finally:
         if rec is not None:
@@ -559,6 +572,19 @@ def success_parts(result: ScanResult, plane_mm: float, plane_deg: float) -> tupl
     """
     plane_reached = bool(plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
     return bool(result.completed), plane_reached
+
+
+def phase_errors(
+    model: ScanModel, phase: list[float], p_W: list[np.ndarray]
+) -> tuple[float, float]:
+    """Mean and final phase error of S2 against the true progress (`learner.scan.progress`).
+
+    Returns NaN for both when S2 never ran.
+    """
+    if not phase:
+        return math.nan, math.nan
+    err = MeanPathProgress(model.enbip).errors(np.asarray(phase), np.asarray(p_W))
+    return float(err.mean()), float(err[-1])
 
 
 def _plane_error(result: ScanResult, rig: Any) -> tuple[float, float]:
