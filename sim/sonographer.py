@@ -29,6 +29,7 @@ __all__ = [
     "MAX_LINEAR_SPEED_M_S",
     "ScriptedDemo",
     "first_liver_index",
+    "person_like_demo",
     "reference_orientation_base",
     "scripted_demo",
     "search_path_base",
@@ -253,3 +254,92 @@ def _respect_speed_limits(
         )
         out[i] = max(out[i], need)
     return out
+
+
+def person_like_demo(
+    phantom: Phantom,
+    *,
+    seed: int,
+    rate_hz: float = 20.0,
+    us: UltrasoundSim | None = None,
+    speed_range: tuple[float, float] = (0.6, 1.6),
+    max_pauses: int = 3,
+) -> ScriptedDemo:
+    """A scripted demo replayed as a person would record it in a browser session (issue #13).
+
+    The poses of :func:`scripted_demo` (same seed) are followed at a speed that wanders within
+    the demo over ``speed_range`` times the scripted one (a smooth random profile, capped by the
+    demo speed limits), stop for 1–``max_pauses`` pauses of 0.3–1.5 s anywhere in the motion, and
+    start 0–2 s into the scripted motion (a different start each time). The final pose is still
+    the standard plane.
+
+    Raises:
+        SimError: for a bad rate or speed range, or as :func:`scripted_demo`.
+    """
+    lo, hi = (float(v) for v in speed_range)
+    if not (0.0 < lo <= hi and math.isfinite(hi)) or max_pauses < 1:
+        raise SimError(
+            f"speed_range must be 0 < lo <= hi, max_pauses >= 1; got {speed_range}, {max_pauses}"
+        )
+    base = scripted_demo(phantom, seed=seed, rate_hz=rate_hz, us=us)
+    rng = np.random.default_rng([seed, 0x9E2])  # independent of the scripted demo's draws
+    dt = 1.0 / base.rate_hz
+    T_src = base.T_base_probe
+    t_src = base.t_s
+    # speed of the scripted motion at each sample, to cap the replayed speed
+    lin = np.linalg.norm(np.diff(T_src[:, :3, 3], axis=0), axis=1) / dt
+    rel = np.einsum("tji,tjk->tik", T_src[:-1, :3, :3], T_src[1:, :3, :3])
+    ang = Rotation.from_matrix(rel).magnitude() / dt
+    cap = np.minimum(
+        MAX_LINEAR_SPEED_M_S / np.maximum(lin, 1e-9),
+        MAX_ANGULAR_SPEED_RAD_S / np.maximum(ang, 1e-9),
+    )
+    # a smooth speed profile: log-speed of a few random sinusoids over the demo
+    n_knots = 3
+    freqs = rng.uniform(0.05, 0.3, n_knots)  # Hz
+    offsets = rng.uniform(0.0, 2 * np.pi, n_knots)
+    mid, half = 0.5 * (math.log(lo) + math.log(hi)), 0.5 * (math.log(hi) - math.log(lo))
+    start_s = rng.uniform(0.0, 2.0)
+    motion_end = base.segment_end_s[-1] if base.segment_end_s else base.duration_s
+    n_pauses = int(rng.integers(1, max_pauses + 1))
+    pause_at = np.sort(rng.uniform(start_s, motion_end, n_pauses))
+    pause_len = rng.uniform(0.3, 1.5, n_pauses)
+    u = start_s  # time along the scripted demo
+    t = 0.0
+    times: list[float] = []
+    k = 0
+    paused_until = -1.0
+    while True:
+        times.append(u)
+        if u >= base.duration_s:
+            break
+        if k < n_pauses and u >= pause_at[k]:
+            paused_until = t + pause_len[k]
+            k += 1
+        t += dt
+        if t < paused_until:
+            continue
+        wave = np.sin(2 * np.pi * freqs * t + offsets).sum() / n_knots
+        speed = math.exp(mid + half * float(np.clip(wave * 1.5, -1.0, 1.0)))
+        i = min(int(u / dt), cap.size - 1)
+        u = min(u + dt * min(speed, float(cap[i])), base.duration_s)
+    src = np.clip(np.asarray(times) / dt, 0, T_src.shape[0] - 1)
+    i0 = np.floor(src).astype(int)
+    i1 = np.minimum(i0 + 1, T_src.shape[0] - 1)
+    a = (src - i0)[:, None]
+    poses = np.repeat(np.eye(4)[None], src.size, axis=0)
+    poses[:, :3, 3] = (1 - a) * T_src[i0, :3, 3] + a * T_src[i1, :3, 3]
+    r0 = Rotation.from_matrix(T_src[i0, :3, :3])
+    step = (r0.inv() * Rotation.from_matrix(T_src[i1, :3, :3])).as_rotvec()
+    poses[:, :3, :3] = (r0 * Rotation.from_rotvec(step * a)).as_matrix()
+    poses[-1] = base.T_base_standard
+    return ScriptedDemo(
+        np.arange(src.size) * dt,
+        poses,
+        seed,
+        base.rate_hz,
+        base.start_index,
+        base.path_base,
+        base.T_base_standard,
+        (),
+    )
