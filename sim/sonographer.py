@@ -285,7 +285,6 @@ def person_like_demo(
     rng = np.random.default_rng([seed, 0x9E2])  # independent of the scripted demo's draws
     dt = 1.0 / base.rate_hz
     T_src = base.T_base_probe
-    t_src = base.t_s
     # speed of the scripted motion at each sample, to cap the replayed speed
     lin = np.linalg.norm(np.diff(T_src[:, :3, 3], axis=0), axis=1) / dt
     rel = np.einsum("tji,tjk->tik", T_src[:-1, :3, :3], T_src[1:, :3, :3])
