@@ -73,9 +73,11 @@ PAPER_PROCESS_NOISE = 1e-8
 #: variance ρ·Var(φ̇_i) of the demos' own speeds (issue #13: ρ = 0 → synthetic phase MAE 0.018,
 #: 0.1 → 0.019, 1 → 0.022, the paper's fixed q = 1e-8 ≈ 27 → 0.031).
 ROBUST_VELOCITY_WANDER = 0.1
-#: The robust filter runs at least this many members (the paper's N = 50): a model of fewer demos
-#: gets extra members drawn from the demos' diagonal prior (see ``EnBIPRun``).
-ROBUST_MIN_MEMBERS = 50
+#: ``min_members`` that fills a few-demo ensemble to the paper's N = 50 with members drawn from the
+#: demos' diagonal prior (see ``EnBIPRun``). Not a default: it helps the phase estimate in open
+#: loop (leave-one-out on 8 demos 0.050 -> 0.037) but in the closed-loop scan its phase ran ahead
+#: and scans stopped 4.7 mm short of the plane (8-demo model, 1 of 2 seeds; 30-demo model, 1 of 2).
+PRIOR_MEMBERS = 50
 
 FORMAT_NAME = "liverscan-enbip"
 FORMAT_VERSION = 1
@@ -228,7 +230,7 @@ class EnBIP:
         phase_spread_floor: float = 0.0,
         method: StepMethod = "fast",
         filter: FilterName = "robust",
-        min_members: int | None = None,
+        min_members: int = 0,
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
@@ -253,12 +255,10 @@ class EnBIP:
                 move the phase (see :class:`EnBIPRun`).
             method: ``"fast"`` or ``"reference"`` step implementation (same results).
             filter: ``"paper"`` (the paper's constants, for ablations) or ``"robust"``
-                (default; process noise from the demos, prior members, see NOTATION.md
-                "Departures").
+                (default; process noise from the demos, see NOTATION.md "Departures").
             min_members: run at least this many members, the ones beyond the (chosen) demos
-                drawn from the demos' diagonal prior; None takes the filter's: 0 (``"paper"``,
-                one member per demo, or when ``ensemble_size`` is given) or
-                ``ROBUST_MIN_MEMBERS`` (``"robust"``).
+                drawn from the demos' diagonal prior (0: one member per demo, the paper's;
+                ``PRIOR_MEMBERS`` fills a few-demo ensemble to 50, see NOTATION.md).
         """
         if filter not in ("paper", "robust"):
             raise EnBIPError(f"filter must be 'paper' or 'robust', got {filter!r}")
@@ -266,9 +266,6 @@ class EnBIP:
             process_noise = (
                 PAPER_PROCESS_NOISE if filter == "paper" else self.velocity_process_noise()
             )
-        if min_members is None:
-            robust_size = filter == "robust" and ensemble_size is None
-            min_members = ROBUST_MIN_MEMBERS if robust_size else 0
         return EnBIPRun(
             self,
             observed=observed,

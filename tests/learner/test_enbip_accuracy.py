@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from learner.enbip import PAPER_PROCESS_NOISE, EnBIP, EnBIPError
+from learner.enbip import PAPER_PROCESS_NOISE, PRIOR_MEMBERS, EnBIP, EnBIPError
 from learner.enbip_accuracy import Accuracy, leave_one_out_accuracy, synthetic_accuracy
 from learner.synthetic import SyntheticTask
 
@@ -72,15 +72,15 @@ def test_leave_one_out_runs_every_fold() -> None:
     assert acc.phase_mae < 0.1 and np.isfinite(acc.pred_observed + acc.pred_unobserved)
 
 
-def test_few_demos_robust_filter_with_prior_members_beats_the_paper_filter() -> None:
+def test_few_demos_robust_filter_and_prior_members_beat_the_paper_filter() -> None:
     def accuracy(**start: object) -> Accuracy:
         return synthetic_accuracy(
             problems=2, filter_seeds=1, tests=2, n_demos=8, hold=0.2, start_options=start
         )
 
     paper = accuracy(filter="paper")
-    only_q = accuracy(filter="robust", min_members=0)
-    robust = accuracy(filter="robust")
+    only_q = accuracy(filter="robust")
+    robust = accuracy(filter="robust", min_members=PRIOR_MEMBERS)
     # measured: paper 0.088, robust q without prior members 0.049, with them 0.037
     assert paper.phase_mae > 0.07 > 0.055 > only_q.phase_mae > 0.045 > robust.phase_mae
     assert robust.pred_observed < 0.5 * paper.pred_observed  # measured 0.32 vs 1.45
@@ -90,8 +90,8 @@ def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference(
     task = SyntheticTask.create(np.random.default_rng(5))
     model = EnBIP.fit(task.warped_demos(np.random.default_rng(6), 8, 200, 260))
     y, _ = task.warped_demo(np.random.default_rng(7), 150)
-    fast = model.start(rng=np.random.default_rng(1))
-    ref = model.start(rng=np.random.default_rng(1), method="reference")
+    fast = model.start(rng=np.random.default_rng(1), min_members=50)
+    ref = model.start(rng=np.random.default_rng(1), min_members=50, method="reference")
     X0 = fast.ensemble
     assert X0.shape == (182, 50)
     demo_w = model.weights.reshape(8, -1)
@@ -103,7 +103,7 @@ def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference(
         a, b = fast.step(obs), ref.step(obs)
         assert a.phase == pytest.approx(b.phase, abs=1e-10)
         np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-8, atol=1e-10)
-    assert model.start(rng=0, filter="paper").ensemble.shape == (182, 8)
-    assert model.start(rng=0, ensemble_size=4).ensemble.shape == (182, 4)
+    assert model.start(rng=0).ensemble.shape == (182, 8)
+    assert model.start(rng=0, ensemble_size=4, min_members=6).ensemble.shape == (182, 6)
     with pytest.raises(EnBIPError, match="min_members"):
         model.start(min_members=-1)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from learner.enbip import NOISE_BLOCK, EnBIP
+from learner.enbip import NOISE_BLOCK, PRIOR_MEMBERS, EnBIP
 from learner.enbip_accuracy import default_fitter
 from learner.synthetic import SyntheticTask
 from server.cli.bench import timing_summary
@@ -95,13 +95,21 @@ def _run(
     return wall, cpu, estimates
 
 
+#: The ablation: the paper's filter, the robust one, and the robust one with prior members.
+FILTERS: dict[str, dict[str, Any]] = {
+    "paper": {"filter": "paper"},
+    "robust": {"filter": "robust"},
+    "robust_prior": {"filter": "robust", "min_members": PRIOR_MEMBERS},
+}
+
+
 def accuracy(args: argparse.Namespace) -> dict[str, Any]:
     """Phase MAE and one-step prediction errors, paper filter vs robust (issue #13)."""
     from learner.enbip_accuracy import leave_one_out_accuracy, synthetic_accuracy
 
     result: dict[str, Any] = {"synthetic_warp": 0.3, "synthetic_hold": args.hold}
     fitter = default_fitter(n_basis=args.basis)
-    for name in ("paper", "robust"):
+    for name, start in FILTERS.items():
         t0 = time.perf_counter()
         acc = synthetic_accuracy(
             problems=args.problems,
@@ -110,7 +118,7 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
             n_dims=args.dims,
             hold=args.hold,
             fitter=fitter,
-            start_options={"filter": name},
+            start_options=start,
             seed=args.seed,
         )
         result.update(acc.as_dict(f"synthetic_{name}_"))
@@ -128,13 +136,13 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
             scale = ScanConfig().observation_noise_scale
         result["loo_demos"] = len(demos)
         result["loo_noise_scale"] = scale
-        for name in ("paper", "robust"):
+        for name, start in FILTERS.items():
             acc = leave_one_out_accuracy(
                 demos,
                 strategies=("A", "B", "C"),
                 filter_seeds=args.filter_seeds,
                 fitter=fitter,
-                start_options={"filter": name, "noise_scale": scale},
+                start_options={**start, "noise_scale": scale},
             )
             result.update(acc.as_dict(f"loo_{name}_"))
     return result
