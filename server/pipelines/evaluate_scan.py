@@ -88,6 +88,12 @@ def summarise(reports: Sequence[ScanReport]) -> dict[str, Any]:
         "successes": len(ok),
         "phase_done": sum(1 for r in reports if r.phase_done),
         "plane_reached": sum(1 for r in reports if r.plane_reached),
+        # against the true progress along the demos' mean path, over all runs (issue #13)
+        "phase_error_mean": _nan_stats([r.phase_error_mean for r in reports])[0],
+        "phase_error_final_max": max(
+            (r.phase_error_final for r in reports if math.isfinite(r.phase_error_final)),
+            default=math.nan,
+        ),
         "e_p_m": e_p,
         "e_q_rad": e_q,
         "steps_mean": steps[0],

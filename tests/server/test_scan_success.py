@@ -1,9 +1,13 @@
 """Issue #13: success means the phase reached done *and* the probe is on the standard plane."""
 
+from dataclasses import MISSING, fields
+
 import numpy as np
+import pytest
 
 from learner.scan import Outcome, ScanResult
-from server.pipelines.scan_runner import PLANE_TOL_DEG, PLANE_TOL_MM, success_parts
+from server.pipelines.evaluate_scan import summarise
+from server.pipelines.scan_runner import PLANE_TOL_DEG, PLANE_TOL_MM, ScanReport, success_parts
 
 
 def result(outcome: Outcome, phase: float) -> ScanResult:
@@ -33,3 +37,28 @@ def test_a_done_phase_off_the_plane_is_a_failure() -> None:
 def test_done_on_the_plane_is_a_success() -> None:
     assert success_parts(result(Outcome.COMPLETED, 0.985), 2.9, 2.9) == (True, True)
     assert success_parts(result(Outcome.FORCE_LIMIT, 0.99), 1.0, 1.0) == (False, True)
+
+
+def report(**kw: object) -> ScanReport:
+    values: dict[str, object] = {}
+    for f in fields(ScanReport):
+        if f.name in kw or f.default is not MISSING:
+            continue
+        values[f.name] = {"bool": False, "str": "", "int": 0, "float": 0.0}.get(
+            str(f.type), [0.0, 0.0, 0.0] if "position" in f.name else [1.0, 0.0, 0.0, 0.0]
+        )
+    return ScanReport(**{**values, **kw})  # type: ignore[arg-type]
+
+
+def test_evaluate_scan_counts_both_parts_and_the_phase_errors() -> None:
+    runs = [
+        report(success=True, phase_done=True, plane_reached=True, phase_error_mean=0.02,
+               phase_error_final=0.001),
+        report(success=False, phase_done=False, plane_reached=True, phase_error_mean=0.1,
+               phase_error_final=0.09),
+        report(success=False, outcome="no_switch"),  # S2 never ran: NaN errors
+    ]  # fmt: skip
+    row = summarise(runs)
+    assert (row["runs"], row["successes"], row["phase_done"], row["plane_reached"]) == (3, 1, 1, 2)
+    assert row["phase_error_mean"] == pytest.approx(0.06)
+    assert row["phase_error_final_max"] == pytest.approx(0.09)
