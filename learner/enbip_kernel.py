@@ -92,6 +92,7 @@ def enkf_step(
     work: np.ndarray,
     kappa: float,
     lookahead: float,
+    weight_gain: float = 1.0,
 ) -> tuple[float, float, int]:  # pragma: no cover - compiled
     """One step in place on ``XT``; returns ``(φ̄, mean φ̇, info)``.
 
@@ -101,6 +102,8 @@ def enkf_step(
         maskf: ``(D,)`` 1.0 for observed dimensions, 0.0 otherwise.
         kappa: ``Δ²/(2σ²)`` (Δ the centre spacing 1/(B-1), σ the basis width).
         lookahead: Δφ of Eq. (13), NaN for "the ensemble-mean φ̇".
+        weight_gain: the weights' part of the update of Eq. (5) is scaled by this (1: the
+            paper's update; the phase and phase velocity always get the full update).
 
     Returns:
         ``(φ̄, φ̇̄, info)``: info 0 on success, 1 if S is not positive definite, 2 if an observed
@@ -209,8 +212,10 @@ def enkf_step(
     for i in range(N):
         XT[i, 0] = abs(XT[i, 0] + dXT[i, 0])
         xbar[0] += XT[i, 0]
-        for k in range(1, L):
-            v = XT[i, k] + dXT[i, k]
+        XT[i, 1] += dXT[i, 1]
+        xbar[1] += XT[i, 1]
+        for k in range(2, L):
+            v = XT[i, k] + weight_gain * dXT[i, k]
             XT[i, k] = v
             xbar[k] += v
     for k in range(L):

@@ -79,6 +79,7 @@ class EnBIPRun:
         method: StepMethod,
         phase_spread_floor: float = 0.0,
         min_members: int = 0,
+        weight_gain: float = 1.0,
     ) -> None:
         D, B, N_all = model.n_dims, model.n_basis, model.n_demos
         fit = model._fit
@@ -98,6 +99,7 @@ class EnBIPRun:
             ("noise_scale", noise_scale),
             ("unobserved_noise", unobserved_noise),
             ("phase_spread_floor", phase_spread_floor),
+            ("weight_gain", weight_gain),
         ):
             if not math.isfinite(value) or (name != "phase_mean" and value < 0.0):
                 raise EnBIPError(f"{name} must be a finite number >= 0, got {value}")
@@ -127,6 +129,7 @@ class EnBIPRun:
         self._lookahead = math.nan if phase_lookahead is None else float(phase_lookahead)
         self._done_phase = float(done_phase)
         self._spread_floor = float(phase_spread_floor)
+        self._weight_gain = float(weight_gain)
         self._n_steps = 0
         self.N, self.D, self.B, self.L = N, D, B, L
 
@@ -228,7 +231,15 @@ class EnBIPRun:
         Z = self._Zblock[self._zi]
         if self._method == "fast":
             ph, phd, info = enkf_step(
-                self._XT, Z, yv, self._maskf, self._const, self._work, self._kappa, self._lookahead
+                self._XT,
+                Z,
+                yv,
+                self._maskf,
+                self._const,
+                self._work,
+                self._kappa,
+                self._lookahead,
+                self._weight_gain,
             )
             if info == 2:
                 raise EnBIPError("observation contains NaN or inf in an observed dimension")
@@ -293,8 +304,10 @@ class EnBIPRun:
         K = np.linalg.solve(S, (A @ HA.T / (N - 1)).T).T
         # Eq. (6)
         Y_tilde = y[:, None] + self._sqrtR[:, None] * Z[:, 2:].T
-        # Eq. (5)
-        X += K @ (Y_tilde - HX)
+        # Eq. (5), the weights' part scaled by the weight gain (1: the paper's)
+        dX = K @ (Y_tilde - HX)
+        dX[2:] *= self._weight_gain
+        X += dX
         X[0] = np.abs(X[0])
         # Eqs. (12)–(13)
         xbar = X.mean(axis=1)
