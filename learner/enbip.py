@@ -73,11 +73,6 @@ PAPER_PROCESS_NOISE = 1e-8
 #: variance ρ·Var(φ̇_i) of the demos' own speeds (issue #13: ρ = 0 → synthetic phase MAE 0.018,
 #: 0.1 → 0.019, 1 → 0.022, the paper's fixed q = 1e-8 ≈ 27 → 0.031).
 ROBUST_VELOCITY_WANDER = 0.1
-#: The robust filter scales the weights' part of the update of Eq. (5) by this (the phase and φ̇
-#: get all of it), so that an observation is explained by moving φ rather than by bending every
-#: member's weights to the current pose (issue #13: leave-one-out on 30 recorded demos, 10 folds,
-#: phase MAE 0.030 -> 0.023; synthetic with 8 demos 0.049 -> 0.031; 50 demos 0.021 either way).
-ROBUST_WEIGHT_GAIN = 0.3
 #: ``min_members`` that fills a few-demo ensemble to the paper's N = 50 with members drawn from the
 #: demos' diagonal prior (see ``EnBIPRun``). Not a default: it helps the phase estimate in open
 #: loop (leave-one-out on 8 demos 0.050 -> 0.037) but in the closed-loop scan its phase ran ahead
@@ -236,7 +231,7 @@ class EnBIP:
         method: StepMethod = "fast",
         filter: FilterName = "robust",
         min_members: int = 0,
-        weight_gain: float | None = None,
+        weight_gain: float = 1.0,
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
@@ -262,8 +257,10 @@ class EnBIP:
             method: ``"fast"`` or ``"reference"`` step implementation (same results).
             filter: ``"paper"`` (the paper's constants, for ablations) or ``"robust"``
                 (default; process noise from the demos, see NOTATION.md "Departures").
-            weight_gain: scales the weights' part of the update of Eq. (5); None takes the
-                filter's: 1 (``"paper"``) or ``ROBUST_WEIGHT_GAIN`` (``"robust"``).
+            weight_gain: scales the weights' part of the update of Eq. (5), φ and φ̇ get all
+                of theirs (1: the paper's update). Below 1 the update explains an observation
+                more by moving φ than by bending every member's weights to it; the closed-loop
+                scan uses 0.3 (`learner.scan.ScanConfig.weight_gain`).
             min_members: run at least this many members, the ones beyond the (chosen) demos
                 drawn from the demos' diagonal prior (0: one member per demo, the paper's;
                 ``PRIOR_MEMBERS`` fills a few-demo ensemble to 50, see NOTATION.md).
@@ -289,9 +286,7 @@ class EnBIP:
             phase_spread_floor=phase_spread_floor,
             method=method,
             min_members=min_members,
-            weight_gain=weight_gain
-            if weight_gain is not None
-            else (1.0 if filter == "paper" else ROBUST_WEIGHT_GAIN),
+            weight_gain=weight_gain,
         )
 
     # -- persistence ------------------------------------------------------------------------

@@ -101,7 +101,17 @@ class ScanConfig:
         min_progress_steps: the commanded phase advances by at least this per tick.
         end_hold_ticks: S2 ends with END_REACHED when the commanded phase is 1 and the probe
             has held the final target for this many ticks while φ̄ < 0.98.
-        enbip_options: extra keyword options for `EnBIP.start`.
+        weight_gain: the weights' part of the enBIP update is scaled by this (`EnBIP.start`).
+            In closed loop the pose the filter observes is the pose it commanded: with the full
+            update every member's weights bend to the current pose, the phase stalls where the
+            demos pause (φ̄ ≈ 0.28 for 300 ticks while the probe moved 30 mm on to the plane,
+            `end_reached`, 8-demo model, breathing 10 mm, seed 200). With 0.3 (robust filter,
+            `--seg-model truth`): breathing seeds 200–206 7 of 7 (1.0: 6 of 7), 50-demo model
+            seeds 30, 0–2 4 of 4 with the mean phase error against the true progress
+            0.009–0.029 (1.0: 0.018–0.034).
+        enbip_options: extra keyword options for `EnBIP.start`. S2 runs its default, the robust
+            filter (issue #13, `learner/NOTATION.md` "Departures"); the paper's filter for an
+            ablation is ``{"filter": "paper", "weight_gain": 1.0}``.
     """
 
     strategy: Strategy = Strategy.A
@@ -132,6 +142,7 @@ class ScanConfig:
     lookahead_steps: float = 3.0
     min_progress_steps: float = 0.5
     end_hold_ticks: int = 60
+    weight_gain: float = 0.3
     enbip_options: dict[str, Any] = field(default_factory=dict)
 
 
@@ -429,6 +440,7 @@ class ScanPolicy:
                 enbip_options={
                     "noise_scale": cfg.observation_noise_scale,
                     "phase_spread_floor": cfg.phase_spread_floor,
+                    "weight_gain": cfg.weight_gain,
                     **cfg.enbip_options,
                 },
                 lookahead=cfg.lookahead_steps,

@@ -17,13 +17,12 @@ def test_robust_filter_beats_the_paper_filter_on_time_warped_demos_with_idle_end
         )
 
     paper, robust = accuracy("paper"), accuracy("robust")
-    # measured: paper 0.0275, robust 0.0170
-    assert paper.phase_mae > 0.022 > 0.020 > robust.phase_mae
+    # measured: paper 0.0275, robust 0.0146
+    assert paper.phase_mae > 0.022 > 0.018 > robust.phase_mae
     assert robust.runs == paper.runs == 24
-    # the price of the damped weight update: observed dimensions one step ahead are predicted
-    # less closely (measured 0.082 vs 0.056), unobserved ones as well as before (0.140 / 0.138)
-    assert robust.pred_observed < 1.6 * paper.pred_observed
-    assert robust.pred_unobserved < 1.1 * paper.pred_unobserved
+    # the one-step predictions stay about as good (measured +11 % and +6 %)
+    assert robust.pred_observed < 1.2 * paper.pred_observed
+    assert robust.pred_unobserved < 1.2 * paper.pred_unobserved
 
 
 def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:
@@ -36,9 +35,7 @@ def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:
     assert phase[99] == pytest.approx(0.331012122552437, rel=1e-9)
     assert phase[199] == pytest.approx(0.6651103451769272, rel=1e-9)
     assert sum(phase) == pytest.approx(150.00312257512672, rel=1e-12)
-    explicit = model.start(
-        rng=np.random.default_rng(5), process_noise=PAPER_PROCESS_NOISE, weight_gain=1.0
-    )
+    explicit = model.start(rng=np.random.default_rng(5), process_noise=PAPER_PROCESS_NOISE)
     assert [explicit.step(obs).phase for obs in y] == phase
 
 
@@ -75,27 +72,28 @@ def test_leave_one_out_runs_every_fold() -> None:
     assert acc.phase_mae < 0.1 and np.isfinite(acc.pred_observed + acc.pred_unobserved)
 
 
-def test_few_demos_robust_filter_beats_the_paper_filter_by_both_departures() -> None:
+def test_few_demos_robust_filter_beats_the_paper_filter_and_the_weight_gain_helps() -> None:
     def accuracy(**start: object) -> Accuracy:
         return synthetic_accuracy(
             problems=2, filter_seeds=1, tests=2, n_demos=8, hold=0.2, start_options=start
         )
 
     paper = accuracy(filter="paper")
-    only_q = accuracy(filter="robust", weight_gain=1.0)
     robust = accuracy(filter="robust")
-    # measured: paper 0.088, robust's process noise alone 0.049, with the weight gain 0.031
-    assert paper.phase_mae > 0.07 > 0.055 > only_q.phase_mae > 0.04 > robust.phase_mae
-    assert robust.pred_observed < 0.3 * paper.pred_observed  # measured 0.22 vs 1.45
-    assert robust.pred_unobserved < 0.3 * paper.pred_unobserved  # 0.34 vs 2.16
+    damped = accuracy(filter="robust", weight_gain=0.3)  # the scan's
+    # measured: paper 0.088, robust 0.049, robust with weight gain 0.3 0.031
+    assert paper.phase_mae > 0.07 > 0.055 > robust.phase_mae > 0.04 > damped.phase_mae
+    assert robust.pred_observed < 0.6 * paper.pred_observed  # measured 0.64 vs 1.45
+    assert damped.pred_unobserved < 0.3 * paper.pred_unobserved  # 0.34 vs 2.16
 
 
 def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference() -> None:
     task = SyntheticTask.create(np.random.default_rng(5))
     model = EnBIP.fit(task.warped_demos(np.random.default_rng(6), 8, 200, 260))
     y, _ = task.warped_demo(np.random.default_rng(7), 150)
-    fast = model.start(rng=np.random.default_rng(1), min_members=PRIOR_MEMBERS)
-    ref = model.start(rng=np.random.default_rng(1), min_members=PRIOR_MEMBERS, method="reference")
+    kw = {"min_members": PRIOR_MEMBERS, "weight_gain": 0.3}
+    fast = model.start(rng=np.random.default_rng(1), **kw)  # type: ignore[arg-type]
+    ref = model.start(rng=np.random.default_rng(1), method="reference", **kw)  # type: ignore[arg-type]
     X0 = fast.ensemble
     assert X0.shape == (182, 50)
     demo_w = model.weights.reshape(8, -1)
@@ -111,3 +109,5 @@ def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference(
     assert model.start(rng=0, ensemble_size=4, min_members=6).ensemble.shape == (182, 6)
     with pytest.raises(EnBIPError, match="min_members"):
         model.start(min_members=-1)
+    with pytest.raises(EnBIPError, match="weight_gain"):
+        model.start(weight_gain=-0.5)

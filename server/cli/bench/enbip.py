@@ -26,6 +26,7 @@ import numpy as np
 
 from learner.enbip import NOISE_BLOCK, PRIOR_MEMBERS, EnBIP
 from learner.enbip_accuracy import default_fitter
+from learner.scan.policy import ScanConfig
 from learner.synthetic import SyntheticTask
 from server.cli.bench import timing_summary
 
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--accuracy",
         action="store_true",
-        help="measure phase MAE and prediction errors (paper vs robust filter) instead of time",
+        help="measure phase MAE and prediction errors (paper vs robust filters) instead of time",
     )
     parser.add_argument(
         "--problems", type=int, default=3, help="--accuracy: synthetic problems (default 3)"
@@ -95,10 +96,12 @@ def _run(
     return wall, cpu, estimates
 
 
-#: The ablation: the paper's filter, the robust one, and the robust one with prior members.
+#: The ablation: the paper's filter, the robust one, the robust one with the scan's damped weight
+#: update (`ScanConfig.weight_gain`), and the robust one with prior members.
 FILTERS: dict[str, dict[str, Any]] = {
     "paper": {"filter": "paper"},
     "robust": {"filter": "robust"},
+    "robust_scan": {"filter": "robust", "weight_gain": ScanConfig().weight_gain},
     "robust_prior": {"filter": "robust", "min_members": PRIOR_MEMBERS},
 }
 
@@ -129,8 +132,6 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
             demos = demos[: args.loo_demos]
         scale = args.loo_noise_scale
         if scale is None:
-            from learner.scan.policy import ScanConfig
-
             # R_obs from the fit residuals of smooth demos is far below the demo-to-demo
             # mismatch; the scan scales it, and so does this (noise scale 1: MAE 0.13–0.2).
             scale = ScanConfig().observation_noise_scale
