@@ -61,7 +61,10 @@ def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
     assert REPORT_KEYS <= set(out)
     assert report.success, out
     assert report.retracted and report.stage_switch_tick > 0 and report.inference_steps > 50
-    assert report.plane_error_mm < 5.0 and report.plane_error_deg < 5.0
+    assert report.plane_error_mm < 3.0 and report.plane_error_deg < 3.0
+    # issue #13: both parts of success, and the phase knows where the probe is
+    assert report.phase_done and report.plane_reached
+    assert report.phase_error_mean < 0.03 and report.phase_error_final < 0.03
     assert abs(report.force_steady_mean_n - 14.0) < 1.0 and report.force_max_n < 25.0
     json.dumps(out)  # finite or None everywhere
     session = load_session(report.session)
