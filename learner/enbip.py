@@ -39,7 +39,7 @@ import json
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,11 +56,28 @@ __all__ = [
     "EnBIPError",
     "EnBIPRun",
     "Estimate",
+    "FilterName",
     "ModelFileError",
     "StepMethod",
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: ``"paper"``: the paper's constants (process noise q = 1e-8); ``"robust"``: the process noise
+#: from the demos' duration spread (see :meth:`EnBIP.velocity_process_noise`).
+FilterName = Literal["paper", "robust"]
+
+#: q of the paper's filter (Eq. 4).
+PAPER_PROCESS_NOISE = 1e-8
+#: ρ of the robust filter: over one mean demo length the phase velocity's random walk has the
+#: variance ρ·Var(φ̇_i) of the demos' own speeds (ρ = 0 → synthetic phase MAE 0.018,
+#: 0.1 → 0.019, 1 → 0.022, the paper's fixed q = 1e-8 ≈ 27 → 0.031).
+ROBUST_VELOCITY_WANDER = 0.1
+#: ``min_members`` that fills a few-demo ensemble to the paper's N = 50 with members drawn from the
+#: demos' diagonal prior (see ``EnBIPRun``). Not a default: it helps the phase estimate in open
+#: loop (leave-one-out on 8 demos 0.050 -> 0.037) but in the closed-loop scan its phase ran ahead
+#: and scans stopped 4.7 mm short of the plane (8-demo model, 1 of 2 seeds; 30-demo model, 1 of 2).
+PRIOR_MEMBERS = 50
 
 FORMAT_NAME = "liverscan-enbip"
 FORMAT_VERSION = 1
@@ -171,6 +188,21 @@ class EnBIP:
         """The JSON metadata given to :meth:`fit` (a copy)."""
         return json.loads(json.dumps(self._metadata))
 
+    def velocity_process_noise(self, wander: float = ROBUST_VELOCITY_WANDER) -> float:
+        """q of Eq. (4) from the demos' duration spread: ``q = ρ · Var(φ̇_i) / T̄``.
+
+        With ``Q = q [[1/3, 1/2], [1/2, 1]]`` per step, φ̇ random-walks with variance ``q`` per
+        step, so over one mean demo length T̄ by ``ρ · Var(φ̇_i)``: the speed may drift within a
+        run by a fraction ρ of how much the demos' speeds differ. The paper's constant 1e-8 lets
+        it drift by about 27 times that on the synthetic problem (a third of the speed itself
+        over one demo), so the phase follows every local deviation of the observations.
+        """
+        return (
+            float(wander)
+            * float(np.var(self._fit.phase_velocities))
+            / float(np.mean(self._fit.lengths))
+        )
+
     def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mean and standard deviation over the demos' fitted trajectories, each ``(T, D)``.
 
@@ -189,7 +221,7 @@ class EnBIP:
         *,
         phase_mean: float = 0.01,
         phase_var: float = 1e-4,
-        process_noise: float = 1e-8,
+        process_noise: float | None = None,
         noise_scale: float = 1.0,
         unobserved_noise: float = 1e8,
         phase_lookahead: float | None = None,
@@ -197,6 +229,9 @@ class EnBIP:
         done_phase: float = 0.98,
         phase_spread_floor: float = 0.0,
         method: StepMethod = "fast",
+        filter: FilterName = "robust",
+        min_members: int = 0,
+        weight_gain: float = 1.0,
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
@@ -206,7 +241,9 @@ class EnBIP:
             phase_mean: mean of the initial phase distribution N(μ, σ²) (paper: 0.01).
             phase_var: its variance (paper: 1e-4).
             process_noise: q of the constant-velocity process noise
-                ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step.
+                ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step; None
+                takes the filter's: 1e-8 (``"paper"``) or :meth:`velocity_process_noise`
+                (``"robust"``).
             noise_scale: multiplies R_obs (the fit residual variances).
             unobserved_noise: an unobserved dimension gets the observation variance
                 ``unobserved_noise · (R_d + E[y_d²])``.
@@ -218,7 +255,22 @@ class EnBIP:
                 paper's filter, lets the spread collapse, after which the update can no longer
                 move the phase (see :class:`EnBIPRun`).
             method: ``"fast"`` or ``"reference"`` step implementation (same results).
+            filter: ``"paper"`` (the paper's constants, for ablations) or ``"robust"``
+                (default; process noise from the demos, see NOTATION.md "Departures").
+            weight_gain: scales the weights' part of the update of Eq. (5), φ and φ̇ get all
+                of theirs (1: the paper's update). Below 1 the update explains an observation
+                more by moving φ than by bending every member's weights to it; the closed-loop
+                scan uses 0.3 (`learner.scan.ScanConfig.weight_gain`).
+            min_members: run at least this many members, the ones beyond the (chosen) demos
+                drawn from the demos' diagonal prior (0: one member per demo, the paper's;
+                ``PRIOR_MEMBERS`` fills a few-demo ensemble to 50, see NOTATION.md).
         """
+        if filter not in ("paper", "robust"):
+            raise EnBIPError(f"filter must be 'paper' or 'robust', got {filter!r}")
+        if process_noise is None:
+            process_noise = (
+                PAPER_PROCESS_NOISE if filter == "paper" else self.velocity_process_noise()
+            )
         return EnBIPRun(
             self,
             observed=observed,
@@ -233,6 +285,8 @@ class EnBIP:
             done_phase=done_phase,
             phase_spread_floor=phase_spread_floor,
             method=method,
+            min_members=min_members,
+            weight_gain=weight_gain,
         )
 
     # -- persistence ------------------------------------------------------------------------

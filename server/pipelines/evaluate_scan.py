@@ -74,6 +74,14 @@ def summarise(reports: Sequence[ScanReport]) -> dict[str, Any]:
     return {
         "runs": len(reports),
         "successes": len(ok),
+        "phase_done": sum(1 for r in reports if r.phase_done),
+        "plane_reached": sum(1 for r in reports if r.plane_reached),
+        # against the true progress along the demos' mean path, over all runs
+        "phase_error_mean": _nan_stats([r.phase_error_mean for r in reports])[0],
+        "phase_error_final_max": max(
+            (r.phase_error_final for r in reports if math.isfinite(r.phase_error_final)),
+            default=math.nan,
+        ),
         "e_p_m": e_p,
         "e_q_rad": e_q,
         "steps_mean": steps[0],
@@ -180,11 +188,15 @@ def markdown(table: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         *force_plane_markdown(table),
         "",
         "e_p, e_q, steps and plane errors over the successful runs; success = φ ≥ 0.98 without a "
-        "stop and the final pose within 5 mm / 5° of the ground-truth standard plane.",
+        "stop (phase_done) and the final pose within 3 mm / 3° of the ground-truth standard "
+        "plane (plane_reached).",
         "",
     ]
     for s, row in table.items():
-        lines.append(f"- {s}: outcomes {row['outcomes']}")
+        lines.append(
+            f"- {s}: outcomes {row['outcomes']}; phase done {row['phase_done']}, plane reached "
+            f"{row['plane_reached']} of {row['runs']}"
+        )
     figs = meta.get("figures", [])
     if figs:
         lines += ["", "Figures: " + ", ".join(f"[{Path(f).name}]({Path(f).name})" for f in figs)]

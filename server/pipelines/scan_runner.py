@@ -7,7 +7,8 @@ pose near home, steps :class:`learner.scan.ScanPolicy` until it is done and reco
 scan is asked to do (`ScanRunConfig`), its hooks and the rig it needs are in
 `server.pipelines.scan_config`.
 
-Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`):
+Success criterion (documented here, used by `liverscan scan` and `liverscan evaluate scan`),
+reported as its two parts `phase_done` and `plane_reached` (`success_parts`):
 the policy reached φ ≥ 0.98 in S2 without any stop, and the probe pose at that moment is within
 `PLANE_TOL_MM` of the simulator's ground-truth left-lobe longitudinal standard plane pose
 (`Phantom.standard_plane_base`, face centre pressed in at the working force) and within
@@ -43,6 +44,7 @@ from learner.scan import (
     calibrate,
     calibration_poses,
 )
+from learner.scan.progress import MeanPathProgress
 from server.dataroot import CALIBRATION_FILE, ENBIP_FILE, ENBIP_META, ENBIP_PREFIX, DataRoot
 from server.pipelines.progress import CancelToken, Progress
 from server.pipelines.scan_config import (
@@ -60,8 +62,8 @@ from server.pipelines.scan_config import (
     check_placement,
 )
 
-PLANE_TOL_MM = 5.0
-PLANE_TOL_DEG = 5.0
+PLANE_TOL_MM = 3.0
+PLANE_TOL_DEG = 3.0
 START_JITTER_M = 0.015  # seeded offset of the start pose from home, per axis
 FIG7_PHASES = (0.2, 0.4, 0.6, 0.8)
 PROGRESS_EVERY_TICKS = 20  # one progress report per second of scan time
@@ -244,6 +246,12 @@ class ScanReport:
     force_switch_step_n: float = math.nan  # max |F - F(switch)| over the 2 s after the switch
     force_target_n: float = math.nan  # F_d
     trace: ScanTrace | None = field(default=None, repr=False, compare=False)
+    # The two parts of `success`: which one failed when a scan fails.
+    phase_done: bool = False
+    plane_reached: bool = False
+    # |s(φ̄) − s(probe)| along the demos' mean path, mean over S2 and at its last tick (#13).
+    phase_error_mean: float = math.nan
+    phase_error_final: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -375,6 +383,8 @@ def run_scan(
                 durable=False,
             )
         trace = ScanTrace()
+        s2_phase: list[float] = []  # φ̄ and the body position in W of every S2 tick (#13)
+        s2_p_W: list[np.ndarray] = []
         forces: list[float] = []
         steady: list[float] = []
         s2_forces: list[float] = []
@@ -417,6 +427,10 @@ def run_scan(
                 rec.on_tick(obs, **extra)
             if opts.keep_trace:
                 _trace_tick(trace, policy, obs, report)
+            im = policy.imitation
+            if report.stage is Stage.S2 and im is not None and math.isfinite(report.phase):
+                s2_phase.append(report.phase)
+                s2_p_W.append(im.state(np.zeros(6), obs.T_base_probe)[6:9])
             if hooks.on_tick is not None:
                 try:
                     hooks.on_tick(obs, report)
@@ -437,7 +451,8 @@ def run_scan(
         message = result.message if interrupted is None else interrupted.message
         session = ""
         plane_mm, plane_deg = _plane_error(result, rig)
-        success = bool(result.completed and plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
+        phase_done, plane_reached = success_parts(result, plane_mm, plane_deg)
+        success = phase_done and plane_reached
         if rec is not None:
             done = rec.finish(
                 outcome=SessionOutcome.GOOD if success else SessionOutcome.BAD,
@@ -467,7 +482,16 @@ def run_scan(
         report_out = _with_force_plane(report_out, result, rig, s2_forces, forces, cfg.force_n)
         if progress is not None:
             progress(1.0, f"{outcome}: {message}")
-        return replace(report_out, outcome=outcome, message=message)
+        phase_err = phase_errors(scan_model, s2_phase, s2_p_W)
+        return replace(
+            report_out,
+            outcome=outcome,
+            message=message,
+            phase_done=phase_done,
+            plane_reached=plane_reached,
+            phase_error_mean=phase_err[0],
+            phase_error_final=phase_err[1],
+        )
     finally:
         if rec is not None:
             rec.abort()
@@ -490,6 +514,31 @@ def _interrupted_result(policy: ScanPolicy, obs: RigObservation) -> ScanResult:
         enbip_step_s=tuple(im.step_s) if im is not None else (),
         retracted=not bool(obs.in_contact),
     )
+
+
+def success_parts(result: ScanResult, plane_mm: float, plane_deg: float) -> tuple[bool, bool]:
+    """The two parts of `success`: ``(phase_done, plane_reached)``.
+
+    ``phase_done``: the phase estimate reached the done phase without a stop (outcome
+    COMPLETED); ``plane_reached``: the final probe pose is within `PLANE_TOL_MM` /
+    `PLANE_TOL_DEG` of the standard plane, whatever the outcome. A scan whose motion ended on
+    the plane with a short phase (END_REACHED) has ``plane_reached`` and not ``phase_done``.
+    """
+    plane_reached = bool(plane_mm <= PLANE_TOL_MM and plane_deg <= PLANE_TOL_DEG)
+    return bool(result.completed), plane_reached
+
+
+def phase_errors(
+    model: ScanModel, phase: list[float], p_W: list[np.ndarray]
+) -> tuple[float, float]:
+    """Mean and final phase error of S2 against the true progress (`learner.scan.progress`).
+
+    Returns NaN for both when S2 never ran.
+    """
+    if not phase:
+        return math.nan, math.nan
+    err = MeanPathProgress(model.enbip).errors(np.asarray(phase), np.asarray(p_W))
+    return float(err.mean()), float(err[-1])
 
 
 def _plane_error(result: ScanResult, rig: ScanRig) -> tuple[float, float]:

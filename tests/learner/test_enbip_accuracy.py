@@ -1,0 +1,113 @@
+"""The phase accuracy benchmark, the paper filter kept for the ablation."""
+
+import numpy as np
+import pytest
+
+from learner.enbip import PAPER_PROCESS_NOISE, PRIOR_MEMBERS, EnBIP, EnBIPError
+from learner.enbip_accuracy import Accuracy, leave_one_out_accuracy, synthetic_accuracy
+from learner.synthetic import SyntheticTask
+
+
+def test_robust_filter_beats_the_paper_filter_on_time_warped_demos_with_idle_ends() -> None:
+    # Warped demos that hold their end for a fifth of the time (as the scan demos do): there the
+    # observations say nothing about the phase and only φ̇ carries it.
+    def accuracy(name: str) -> Accuracy:
+        return synthetic_accuracy(
+            problems=3, filter_seeds=1, tests=2, hold=0.2, start_options={"filter": name}
+        )
+
+    paper, robust = accuracy("paper"), accuracy("robust")
+    # measured: paper 0.0275, robust 0.0146
+    assert paper.phase_mae > 0.022 > 0.018 > robust.phase_mae
+    assert robust.runs == paper.runs == 24
+    # the one-step predictions stay about as good (measured +11 % and +6 %)
+    assert robust.pred_observed < 1.2 * paper.pred_observed
+    assert robust.pred_unobserved < 1.2 * paper.pred_unobserved
+
+
+def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:
+    # Recorded with commit 503f658 (the paper's q = 1e-8 was then the only filter).
+    task = SyntheticTask.create(np.random.default_rng(7))
+    model = EnBIP.fit(task.demos(np.random.default_rng(8), 50, 250, 350), n_basis=15)
+    y, _ = task.demo(np.random.default_rng(21), 300)
+    run = model.start(rng=np.random.default_rng(5), filter="paper")
+    phase = [run.step(obs).phase for obs in y]
+    assert phase[99] == pytest.approx(0.331012122552437, rel=1e-9)
+    assert phase[199] == pytest.approx(0.6651103451769272, rel=1e-9)
+    assert sum(phase) == pytest.approx(150.00312257512672, rel=1e-12)
+    explicit = model.start(rng=np.random.default_rng(5), process_noise=PAPER_PROCESS_NOISE)
+    assert [explicit.step(obs).phase for obs in y] == phase
+
+
+def test_robust_process_noise_comes_from_the_demos_duration_spread() -> None:
+    task = SyntheticTask.create(np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    equal = EnBIP.fit([task.demo(rng, 200)[0] for _ in range(5)])
+    assert equal.velocity_process_noise() == 0.0  # one speed: nothing to wander
+    lengths = [150, 200, 250, 300]
+    model = EnBIP.fit([task.demo(rng, T)[0] for T in lengths])
+    speeds = 1.0 / np.array(lengths)
+    assert model.velocity_process_noise(1.0) == pytest.approx(np.var(speeds) / np.mean(lengths))
+    with pytest.raises(EnBIPError, match="filter must be 'paper' or 'robust'"):
+        model.start(filter="kalman")  # type: ignore[arg-type]
+
+
+def test_warped_demos_keep_their_ends_and_hold() -> None:
+    task = SyntheticTask.create(np.random.default_rng(0))
+    clean_end = task.clean(np.array([0.0, 1.0]), np.zeros(3))
+    y, phase = task.warped_demo(
+        np.random.default_rng(1), 200, warp=0.4, hold=0.25, style=np.zeros(3)
+    )
+    np.testing.assert_allclose(phase, np.linspace(0, 1, 200))
+    np.testing.assert_allclose(y[[0, -1]], clean_end, atol=5 * task.noise)
+    tail = y[int(0.8 * 200) :]
+    assert np.all(tail.std(axis=0) < 2 * task.noise)  # the held end does not move
+
+
+def test_leave_one_out_runs_every_fold() -> None:
+    task = SyntheticTask.create(np.random.default_rng(2))
+    demos = task.warped_demos(np.random.default_rng(3), 9, 120, 160)
+    acc = leave_one_out_accuracy(demos, strategies=("A", "B"), max_folds=3)
+    assert acc.runs == 6 and acc.phase_mae_runs.shape == (6,)
+    assert acc.phase_mae < 0.1 and np.isfinite(acc.pred_observed + acc.pred_unobserved)
+
+
+def test_few_demos_robust_filter_beats_the_paper_filter_and_the_weight_gain_helps() -> None:
+    def accuracy(**start: object) -> Accuracy:
+        return synthetic_accuracy(
+            problems=2, filter_seeds=1, tests=2, n_demos=8, hold=0.2, start_options=start
+        )
+
+    paper = accuracy(filter="paper")
+    robust = accuracy(filter="robust")
+    damped = accuracy(filter="robust", weight_gain=0.3)  # the scan's
+    # measured: paper 0.088, robust 0.049, robust with weight gain 0.3 0.031
+    assert paper.phase_mae > 0.07 > 0.055 > robust.phase_mae > 0.04 > damped.phase_mae
+    assert robust.pred_observed < 0.6 * paper.pred_observed  # measured 0.64 vs 1.45
+    assert damped.pred_unobserved < 0.3 * paper.pred_unobserved  # 0.34 vs 2.16
+
+
+def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference() -> None:
+    task = SyntheticTask.create(np.random.default_rng(5))
+    model = EnBIP.fit(task.warped_demos(np.random.default_rng(6), 8, 200, 260))
+    y, _ = task.warped_demo(np.random.default_rng(7), 150)
+    kw = {"min_members": PRIOR_MEMBERS, "weight_gain": 0.3}
+    fast = model.start(rng=np.random.default_rng(1), **kw)  # type: ignore[arg-type]
+    ref = model.start(rng=np.random.default_rng(1), method="reference", **kw)  # type: ignore[arg-type]
+    X0 = fast.ensemble
+    assert X0.shape == (182, 50)
+    demo_w = model.weights.reshape(8, -1)
+    np.testing.assert_array_equal(X0[2:, :8].T, demo_w)  # the demos first, as they are
+    assert np.all(X0[1] > 0)
+    # the drawn members share the demos' mean and spread, entry by entry
+    np.testing.assert_allclose(X0[2:, 8:].mean(axis=1), demo_w.mean(axis=0), atol=0.5)
+    for obs in y:
+        a, b = fast.step(obs), ref.step(obs)
+        assert a.phase == pytest.approx(b.phase, abs=1e-10)
+        np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-8, atol=1e-10)
+    assert model.start(rng=0).ensemble.shape == (182, 8)
+    assert model.start(rng=0, ensemble_size=4, min_members=6).ensemble.shape == (182, 6)
+    with pytest.raises(EnBIPError, match="min_members"):
+        model.start(min_members=-1)
+    with pytest.raises(EnBIPError, match="weight_gain"):
+        model.start(weight_gain=-0.5)
