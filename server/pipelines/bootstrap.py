@@ -199,6 +199,7 @@ def bootstrap(
             f"{record['truth_error_deg']:.3f}° from the simulator's truth",
         )
         done["calibration"] = True
+    built = ", ".join(done)
     done["wall_s"] = round(time.perf_counter() - t0, 1)
-    report(1.0, "library complete" + (f" (built: {', '.join(done)})" if len(done) > 1 else ""))
+    report(1.0, "library complete" + (f" (built: {built})" if built else ""))
     return done
