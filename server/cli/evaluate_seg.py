@@ -8,7 +8,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from server.cli.hints import flag_hints
-from server.cli.seg_options import add_training_arguments
+from server.cli.seg_options import add_training_arguments, training_options
 
 if TYPE_CHECKING:  # torch loads on first use, not with every `liverscan` command
     from server.pipelines.evaluate_seg import EvaluateSegConfig
@@ -59,20 +59,11 @@ def config_from_args(args: argparse.Namespace) -> EvaluateSegConfig:
 
     with flag_hints(FLAGS):
         return EvaluateSegConfig(
-            dataset=args.dataset,
-            frames=args.frames,
             folds=args.folds,
             archs=tuple(args.archs.split(",")),
             models=tuple(args.models.split(",")) if args.models is not None else None,
             latency_runs=args.latency_runs,
-            epochs=args.epochs,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            patience=args.patience,
-            unet_base=args.unet_base,
-            augment=not args.no_augment,
-            seed=args.seed,
-            threads=args.threads,
+            **training_options(args),
             command="liverscan " + " ".join(sys.argv[1:]) if sys.argv else "",
         )
 

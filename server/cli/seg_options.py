@@ -6,6 +6,7 @@ Kept apart from both verbs so that building the parser loads neither torch nor a
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 
 def add_training_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,3 +37,19 @@ def add_training_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-augment", action="store_true", help="train without augmentation")
     p.add_argument("--seed", type=int, default=0, help="seed of init, split, shuffling")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+
+
+def training_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The parsed shared options as the keyword arguments both verbs' configs take."""
+    return {
+        "dataset": args.dataset,
+        "frames": args.frames,
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "patience": args.patience,
+        "unet_base": args.unet_base,
+        "augment": not args.no_augment,
+        "seed": args.seed,
+        "threads": args.threads,
+    }

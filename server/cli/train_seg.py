@@ -9,7 +9,7 @@ from typing import Any
 
 from learner.seg.train import EpochLog
 from server.cli.common import TqdmProgress
-from server.cli.seg_options import add_training_arguments
+from server.cli.seg_options import add_training_arguments, training_options
 from server.dataroot import DataRoot
 from server.errors import BadArgument
 from server.pipelines.train_seg import (
@@ -52,16 +52,7 @@ def config_from_args(args: argparse.Namespace) -> TrainSegConfig:
     """The pipeline's config from the parsed options."""
     return TrainSegConfig(
         arch=args.arch,
-        dataset=args.dataset,
-        frames=args.frames,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        patience=args.patience,
-        unet_base=args.unet_base,
-        augment=not args.no_augment,
-        seed=args.seed,
-        threads=args.threads,
+        **training_options(args),
         name=args.name,
         init=args.init,
         resume=args.resume,
