@@ -34,6 +34,17 @@ def common_parser() -> argparse.ArgumentParser:
     return parent
 
 
+def add_admittance_option(parser: argparse.ArgumentParser) -> None:
+    """`--admittance ours|paper`: the force controller of a scan (`ScanRunConfig.admittance`)."""
+    parser.add_argument(
+        "--admittance",
+        choices=("ours", "paper"),
+        default="ours",
+        help="force controller: 'ours' (feed-forward, rebased at the switch, integral term, "
+        "force-rate limit; default) or 'paper' (Eqs. 19-20 as printed, for comparison)",
+    )
+
+
 def print_result(result: dict[str, Any], *, as_json: bool) -> None:
     """One JSON object with `--json`, else an indented two-column table."""
     if as_json:

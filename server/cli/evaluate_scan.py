@@ -7,17 +7,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from server.cli.hints import flag_hints
+from server.cli.common import add_admittance_option
+from server.cli.hints import SCAN_SETTING_FLAGS, flag_hints
 
 FLAGS = {
-    "unknown phantom placement": "--placement",
-    "phantom placement": "--placement",
+    **SCAN_SETTING_FLAGS,
     "runs": "--runs",
     "strategies": "--strategies",
     "strategy": "--strategies",
-    "breathing amplitude": "--breathing",
-    "breathing period": "--breathing-period",
-    "seed": "--seed",
 }
 
 
@@ -40,13 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-fig11", action="store_true", help="skip the extra placement-B scan of Fig. 11"
     )
-    parser.add_argument(
-        "--admittance",
-        choices=("ours", "paper"),
-        default="ours",
-        help="force controller: 'ours' (feed-forward, rebased at the switch, integral term, "
-        "force-rate limit; default) or 'paper' (Eqs. 19-20 as printed, for comparison)",
-    )
+    add_admittance_option(parser)
     parser.add_argument("--out", type=Path, default=None, help="report folder")
 
 

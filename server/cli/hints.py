@@ -12,6 +12,16 @@ from contextlib import contextmanager
 
 from server.errors import BadArgument
 
+# The scan settings `scan` and `evaluate scan` share, as the library words them → their option.
+SCAN_SETTING_FLAGS = {
+    "unknown phantom placement": "--placement",
+    "phantom placement": "--placement",
+    "breathing amplitude": "--breathing",
+    "breathing period": "--breathing-period",
+    "seed": "--seed",
+    "force controller": "--admittance",
+}
+
 
 @contextmanager
 def flag_hints(flags: dict[str, str]) -> Iterator[None]:

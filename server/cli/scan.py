@@ -10,7 +10,8 @@ import argparse
 import json
 from typing import Any
 
-from server.cli.hints import flag_hints
+from server.cli.common import add_admittance_option
+from server.cli.hints import SCAN_SETTING_FLAGS, flag_hints
 
 HELP = "run one autonomous liver scan (S1 initial positioning, S2 enBIP imitation)"
 
@@ -41,26 +42,14 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
         "--breathing-period", type=float, default=4.0, metavar="S", help="respiratory period"
     )
     p.add_argument("--seed", type=int, default=0, help="seeds every noise source of the run")
-    p.add_argument(
-        "--admittance",
-        choices=("ours", "paper"),
-        default="ours",
-        help="force controller: 'ours' (default) or 'paper' (Eqs. 19-20 as printed)",
-    )
+    add_admittance_option(p)
     p.add_argument("--recalibrate", action="store_true", help="re-run the hand-eye calibration")
     p.add_argument("--no-record", action="store_true", help="do not record the scan as a session")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.set_defaults(func=_run)
 
 
-SCAN_FLAGS = {
-    "unknown phantom placement": "--placement",
-    "phantom placement": "--placement",
-    "strategy": "--strategy",
-    "breathing amplitude": "--breathing",
-    "breathing period": "--breathing-period",
-    "seed": "--seed",
-}
+SCAN_FLAGS = {**SCAN_SETTING_FLAGS, "strategy": "--strategy"}
 
 
 def _run(args: argparse.Namespace) -> int:
