@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.ik import cross3
 from sim.probe_geometry import PROBE_FACE_ELEVATION_M, PROBE_FACE_RADIUS_M, PROBE_FACE_WIDTH_M
 
 SkinSurface = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # (N,2) -> (N,), (N,3)
@@ -115,7 +116,7 @@ class SkinContact:
         slip = np.tanh(speed / cfg.slip_speed_m_s)
         f_pts = f_n[:, None] * normal - cfg.friction_coeff * (f_n[:, None] * slip) * t_dir
         force = f_pts.sum(axis=0)
-        torque = np.cross(pts - p, f_pts).sum(axis=0)
+        torque = cross3(pts - p, f_pts).sum(axis=0)
         total = f_n.sum()
         centre = (f_n @ pts) / total if total > 0 else p.copy()
         wrench = -np.concatenate([R.T @ force, R.T @ torque])

@@ -38,6 +38,17 @@ class IKConfig:
     restarts: int = 12
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis of (..., 3) arrays: `np.cross`'s arithmetic without its overhead.
+
+    `np.cross` spends ~0.1 ms per call on axis bookkeeping, which the scan's IK (tens of thousands
+    of 3-vector products per scan) felt as 15 % of its time.
+    """
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """(3,) rotation vector of a rotation matrix (axis * angle), robust near 0 and pi."""
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
@@ -78,11 +89,11 @@ def probe_jacobian(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     frames = fk_frames(np.asarray(q, dtype=float))
     T = frames[-1] @ T_flange_probe
     p = T[:3, 3]
+    F = np.stack(frames[:6])  # (6, 4, 4)
+    z, r = F[:, :3, 2], p - F[:, :3, 3]  # joint axes and lever arms, (6, 3) each
     J = np.empty((6, 6))
-    for i in range(6):
-        z, o = frames[i][:3, 2], frames[i][:3, 3]
-        J[:3, i] = np.cross(z, p - o)
-        J[3:, i] = z
+    J[:3] = cross3(z, r).T
+    J[3:] = z.T
     return T, J
 
 
