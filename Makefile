@@ -4,6 +4,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DATA    ?= recordings
+# pytest workers (pytest-xdist); a test module stays on one worker, so its fixtures are built once
+TEST_WORKERS ?= auto
 
 .PHONY: run test lint typecheck imports pytest chromium clean-venv
 
@@ -36,7 +38,7 @@ imports: $(STAMP)
 	$(BIN)/lint-imports
 
 pytest: $(STAMP) chromium
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test: lint typecheck imports pytest
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.ik import cross3
+from sim.linalg import cross3
 from sim.probe_geometry import PROBE_FACE_ELEVATION_M, PROBE_FACE_RADIUS_M, PROBE_FACE_WIDTH_M
 
 SkinSurface = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # (N,2) -> (N,), (N,3)

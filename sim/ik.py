@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.errors import UnreachableError
+from sim.linalg import cross3
 from sim.ur3 import (
     JOINT_LOWER_RAD,
     JOINT_UPPER_RAD,
@@ -36,17 +37,6 @@ class IKConfig:
     null_gain: float = 0.05  # pull towards the rest pose per iteration
     max_step_rad: float = 0.4  # per-iteration joint step bound
     restarts: int = 12
-
-
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis of (..., 3) arrays: `np.cross`'s arithmetic without its overhead.
-
-    `np.cross` spends ~0.1 ms per call on axis bookkeeping, which the scan's IK (tens of thousands
-    of 3-vector products per scan) felt as 15 % of its time.
-    """
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tomllib
@@ -105,3 +106,21 @@ def test_readme_commands_parse() -> None:
     for argv in lines:
         args = parser.parse_args(argv[1:])
         assert callable(args.func), argv
+
+
+@pytest.mark.slow
+def test_json_output_is_one_object_even_when_a_library_prints(tmp_path: Path) -> None:
+    # the studio's viser server prints a banner to stdout as it starts and stops
+    argv = ["bench", "studio", "--rig", "fake", "--no-scan", "--headless-clients"]
+    argv += ["--clients", "0", "--seconds", "2", "--data", str(tmp_path), "--json"]
+    done = subprocess.run(
+        [sys.executable, "-m", "server.cli", *argv],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).parents[1],
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)  # the whole of stdout
+    assert result["mode"] == "headless" and result["ticks"] > 0
+    assert "viser" in done.stderr  # the banner went to stderr instead

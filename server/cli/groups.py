@@ -7,6 +7,8 @@ A dict is printed as a table, or as one JSON object with `--json`; an int is the
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sys
 from types import ModuleType
 from typing import Any
 
@@ -33,7 +35,13 @@ def register_group(
 
 def _runner(module: ModuleType) -> Any:
     def run(args: argparse.Namespace) -> int:
-        result = module.run(args)
+        if args.json:
+            # one JSON object on stdout: what libraries print meanwhile (viser's banner, Ray's
+            # notices) goes to stderr
+            with contextlib.redirect_stdout(sys.stderr):
+                result = module.run(args)
+        else:
+            result = module.run(args)
         if isinstance(result, dict):
             print_result(result, as_json=args.json)
             return 0

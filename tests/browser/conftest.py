@@ -48,14 +48,11 @@ def scan_ready(running: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
     import sys
 
     sys.path.insert(0, str(Path(__file__).parents[1] / "server"))
-    from _scan_setup import record_fast_demos
+    from _scan_setup import fast_library
 
-    from server.cli import main
     from server.pipelines.scan_runner import enbip_dirs, load_or_calibrate
 
-    demos = tmp_path_factory.mktemp("scan-demos")
-    record_fast_demos(demos, count=3)
-    assert main(["train", "enbip", "--data", str(demos), "--seg-model", "recorded"]) == 0
+    demos = fast_library(tmp_path_factory, count=3)
     (model,) = enbip_dirs(demos)
     data = running.studio.data_root
     shutil.copytree(model, data / "models" / model.name)

@@ -208,10 +208,10 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     page.get_by_role("button", name="Start scan").click(force=True)
     _wait(lambda: studio.scans.running, what="the scan to start")
     assert studio.scans.current["options"]["seg_model"] == "truth"
+    # S1's first sub-stage can pass before a loaded machine's software render shows it
     page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
     assert studio.mode == "scan"
     plot = page.locator(".uplot", has_text="Phase, phase velocity, and progress")
-    page.get_by_text("S1 · initial positioning").first.wait_for(timeout=30_000)
     before = plot.screenshot()
     _shot(page, "scan_s1")
     page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=30_000)

@@ -8,11 +8,14 @@ place of a trained network, as `liverscan scan --seg-model truth` does.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from learner.image_state import image_state
+from server.cli import main
 from server.sessions import (
     LandmarkSource,
     Outcome,
@@ -66,3 +69,23 @@ def record_fast_demos(data_root: Path, *, count: int = 8, placement: str = "A") 
             )
         paths.append(rec.finish(outcome=Outcome.GOOD).path)
     return paths
+
+
+_LIBRARIES: dict[int, Path] = {}
+
+
+def fast_library(tmp_path_factory: pytest.TempPathFactory, *, count: int) -> Path:
+    """A data root of its own holding `count` fast demos and an enBIP model fitted on their
+    recorded ξ (`train enbip --seg-model recorded`).
+
+    The demos are recorded and fitted once per test process; every caller gets a copy, so what
+    its tests add (scans, calibrations, baselines stored beside the model) stays its own.
+    """
+    if count not in _LIBRARIES:
+        src = tmp_path_factory.mktemp(f"fast-library-{count}")
+        record_fast_demos(src, count=count)
+        assert main(["train", "enbip", "--data", str(src), "--seg-model", "recorded"]) == 0
+        _LIBRARIES[count] = src
+    root = tmp_path_factory.mktemp("library")
+    shutil.copytree(_LIBRARIES[count], root, dirs_exist_ok=True)
+    return root

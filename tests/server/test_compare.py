@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from _scan_setup import record_fast_demos
+from _scan_setup import fast_library
 
 from learner.scan import Stage, TickReport
 from server.cli import main
@@ -23,10 +23,7 @@ ROW_KEYS = {
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("compare")
-    record_fast_demos(root, count=3)
-    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
-    return root
+    return fast_library(tmp_path_factory, count=3)
 
 
 def _error(capsys) -> str:

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from _scan_setup import record_fast_demos
+from _scan_setup import fast_library
 
 from learner.scan import ScanConfig
 from server.cli import main
@@ -27,10 +27,7 @@ REPORT_KEYS = {
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scan")
-    record_fast_demos(root, count=8)
-    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
-    return root
+    return fast_library(tmp_path_factory, count=8)
 
 
 def test_train_enbip_stores_a_versioned_model_with_its_data(data, capsys) -> None:

@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from _scan_setup import record_fast_demos
+from _scan_setup import fast_library
 
-from server.cli import main
 from server.pipelines.evaluate_scan import EvaluateScanConfig, evaluate_scans
 from server.pipelines.scan_config import ScanRunConfig
 from server.pipelines.scan_runner import STEADY_SKIP_TICKS, plane_error_split, steady_force
@@ -51,10 +50,7 @@ def test_admittance_choice_is_checked() -> None:
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scan-force")
-    record_fast_demos(root, count=8)
-    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
-    return root
+    return fast_library(tmp_path_factory, count=8)
 
 
 @pytest.mark.slow

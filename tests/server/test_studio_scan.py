@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _scan_setup import record_fast_demos
+from _scan_setup import fast_library
 
-from server.cli import main
 from server.dataroot import DataRoot
 from server.pipelines.scan_runner import load_or_calibrate, load_scan_model
 from server.studio import ScanOptions, StudioConfig
@@ -38,9 +37,7 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three recorded demos, an enBIP model fitted to their recorded ξ, a stored calibration."""
-    root = tmp_path_factory.mktemp("studio-scan")
-    record_fast_demos(root, count=3)
-    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded"]) == 0
+    root = fast_library(tmp_path_factory, count=3)
     with SimRig("A", seed=0) as rig:
         load_or_calibrate(root, rig)
     return root

@@ -10,7 +10,7 @@ import socket
 import time
 
 import pytest
-from _scan_setup import record_fast_demos
+from _scan_setup import fast_library
 
 from server.cli import main
 from server.errors import BadArgument, Unavailable
@@ -27,10 +27,7 @@ CELL_KEYS = {
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sweep")
-    record_fast_demos(root, count=8)
-    assert main(["train", "enbip", "--data", str(root), "--seg-model", "recorded", "--json"]) == 0
-    return root
+    return fast_library(tmp_path_factory, count=8)
 
 
 def _closed_port() -> int:
