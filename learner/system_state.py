@@ -163,3 +163,22 @@ def pose_from_system_state(y: ArrayLike, T_base_W: ArrayLike, q_r: ArrayLike) ->
     T_W[..., :3, 3] = arr[..., P]
     T_W[..., 3, 3] = 1.0
     return to_base_frame(T_W, T_base_W)
+
+
+def live_system_state(
+    xi: ArrayLike, T_base_probe: ArrayLike, T_probe_body: ArrayLike, T_base_W: ArrayLike,
+    q_r: ArrayLike,
+) -> FloatArray:  # fmt: skip
+    """The system state y (12,) of one live tick: the image state ξ (6,) and the pose of the
+    tracked body (the probe pose times `T_probe_body`) in frame W (Eq. 1)."""
+    T_base_body = np.asarray(T_base_probe, dtype=float) @ np.asarray(T_probe_body, dtype=float)
+    y = system_states(np.asarray(xi, dtype=float)[None], T_base_body[None], T_base_W, q_r)
+    return np.asarray(y[0], dtype=float)
+
+
+def probe_target(
+    y: ArrayLike, T_base_W: ArrayLike, q_r: ArrayLike, T_body_probe: ArrayLike
+) -> FloatArray:
+    """The probe pose T_base_probe (4, 4) that a predicted system state y asks for (Eq. 18)."""
+    T_body = pose_from_system_state(y, T_base_W, q_r)
+    return np.asarray(T_body @ np.asarray(T_body_probe, dtype=float), dtype=float)

@@ -23,7 +23,7 @@ from learner.enbip import Estimate
 from learner.frames import invert_pose
 from learner.scan.imitation import ImitationFactory
 from learner.scan.s2 import ScanModel, Strategy
-from learner.system_state import pose_from_system_state, system_states
+from learner.system_state import live_system_state, probe_target
 
 DONE_PHASE = 0.98
 
@@ -104,11 +104,7 @@ class BaselineImitation:
 
     def state(self, xi: np.ndarray, T_base_probe: np.ndarray) -> FloatArray:
         """The live system state y (12,) from the image state and the probe pose."""
-        T_base_body = np.asarray(T_base_probe, dtype=float) @ self.T_probe_body
-        y = system_states(
-            np.asarray(xi, dtype=float)[None], T_base_body[None], self.T_base_W, self.model.q_r
-        )
-        return np.asarray(y[0], dtype=float)
+        return live_system_state(xi, T_base_probe, self.T_probe_body, self.T_base_W, self.model.q_r)
 
     def step(self, xi: np.ndarray, T_base_probe: np.ndarray) -> tuple[Estimate, FloatArray]:
         """Advance the phase one step and return the target at ``φ + Δφ``."""
@@ -119,8 +115,7 @@ class BaselineImitation:
         phase = self.run.phase
         self.commanded_phase = min(phase + self.lookahead, 1.0)
         y_cmd = self.run.predict(self.commanded_phase)
-        T_body = pose_from_system_state(y_cmd, self.T_base_W, self.model.q_r)
-        target = np.asarray(T_body @ self.T_body_probe, dtype=float)
+        target = probe_target(y_cmd, self.T_base_W, self.model.q_r, self.T_body_probe)
         self.step_s.append(time.perf_counter() - t0)
         est = Estimate(
             phase=phase,

@@ -24,7 +24,7 @@ from learner.enbip import EnBIP, EnBIPRun, Estimate
 from learner.errors import LearnerError
 from learner.frames import invert_pose
 from learner.manifold import matrix_from_quat
-from learner.system_state import observation_mask, pose_from_system_state, system_states
+from learner.system_state import live_system_state, observation_mask, probe_target
 
 FloatArray = NDArray[np.float64]
 
@@ -148,10 +148,7 @@ class Imitation:
 
     def state(self, xi: np.ndarray, T_base_probe: np.ndarray) -> FloatArray:
         """The live system state y (12,) from the image state and the probe pose."""
-        T_base_body = np.asarray(T_base_probe, dtype=float) @ self.T_probe_body
-        xi_1 = np.asarray(xi, dtype=float)[None]
-        y = system_states(xi_1, T_base_body[None], self.T_base_W, self.model.q_r)
-        return np.asarray(y[0], dtype=float)
+        return live_system_state(xi, T_base_probe, self.T_probe_body, self.T_base_W, self.model.q_r)
 
     def step(self, xi: np.ndarray, T_base_probe: np.ndarray) -> tuple[Estimate, FloatArray]:
         """One enBIP step (Eqs. 4–13) and the probe target it predicts (Eqs. 14, 18).
@@ -170,6 +167,4 @@ class Imitation:
             phase = est.phase + self.lookahead
         self.commanded_phase = min(phase, 1.0)
         y_cmd = self.run.predict(self.commanded_phase)
-        T_body = pose_from_system_state(y_cmd, self.T_base_W, self.model.q_r)
-        T_target = np.asarray(T_body @ self.T_body_probe, dtype=float)
-        return est, T_target
+        return est, probe_target(y_cmd, self.T_base_W, self.model.q_r, self.T_body_probe)
