@@ -295,27 +295,11 @@ def _measure_browsers(
         time.sleep(2.0)  # let the pages render their first frames
         for page in pages:
             page.evaluate(COUNTER_JS)
-        studio.loop.reset_stats()
-        _say(f"measuring for {seconds:g} s with {n} browsers")
-        cpu = _ThreadCPU()
-        t0 = time.time()
-        while time.time() - t0 < seconds:
-            drive.step()
-            time.sleep(0.25)
-        elapsed = time.time() - t0
-        stats = studio.loop.stats()
-        cpu_by_thread = cpu.per_s()
-        fps = [float(page.evaluate(READ_JS)) / elapsed for page in pages]
+        window = _window(studio, drive, seconds, f"{n} browsers")
+        fps = [float(page.evaluate(READ_JS)) / window["elapsed"] for page in pages]
         if browser is not None:
             browser.close()
-    return {
-        "elapsed": elapsed,
-        "stats": stats,
-        "fps": fps,
-        "cpu_s_per_s_by_thread": cpu_by_thread,
-        "scans_started": drive.scans,
-        "scan_state_at_end": drive.scan_state(),
-    }
+    return {**window, "fps": fps}
 
 
 def _measure_headless(
@@ -355,21 +339,13 @@ def _measure_headless(
             drive.step()
             time.sleep(0.25)
     time.sleep(2.0)
-    studio.loop.reset_stats()
     if watchers is not None:
         assert watchers.stdin is not None
         watchers.stdin.write("go\n")
         watchers.stdin.flush()
-    _say(f"measuring for {seconds:g} s with {n} headless watchers")
-    cpu = _ThreadCPU()
     ui0 = (running.ui.frames_sent, getattr(running.ui, "frames_skipped", 0))
-    t0 = time.time()
-    while time.time() - t0 < seconds:
-        drive.step()
-        time.sleep(0.25)
-    elapsed = time.time() - t0
-    stats = studio.loop.stats()
-    cpu_by_thread = cpu.per_s()
+    window = _window(studio, drive, seconds, f"{n} headless watchers")
+    elapsed = window["elapsed"]
     ui_frames = running.ui.frames_sent - ui0[0]
     ui_skips = getattr(running.ui, "frames_skipped", 0) - ui0[1]
     result: dict[str, Any] = {"ultrasound_fps_per_client": [], "kB_per_s_per_client": []}
@@ -380,19 +356,34 @@ def _measure_headless(
     kbps = result.get("kB_per_s_per_client", [])
     fox_fps = result.get("foxglove_ultrasound_fps_per_client", [])
     return {
+        **window,
         "foxglove_clients": foxglove_clients,
         "foxglove_ultrasound_fps_per_client": fox_fps,
         "foxglove_ultrasound_fps_min": round(min(fox_fps), 2) if fox_fps else None,
-        "elapsed": elapsed,
-        "stats": stats,
         "fps": list(result["ultrasound_fps_per_client"]),
-        "cpu_s_per_s_by_thread": cpu_by_thread,
         "ui_frames_per_s": round(ui_frames / elapsed, 2),
         "ui_rate_hz_at_end": _ui_rate(running.ui),
         "ui_images_skipped_per_client_per_s": round(ui_skips / elapsed / max(n, 1), 2),
         "watchers_ready": ready if watchers is not None else 0,
         "kB_per_s_per_client_median": round(float(np.median(kbps)), 1) if kbps else 0.0,
         "watcher_errors": result.get("errors", []),
+    }
+
+
+def _window(studio: Any, drive: _Drive, seconds: float, who: str) -> dict[str, Any]:
+    """Drive the studio for the measurement window; the loop's stats and CPU per thread over it
+    (both modes measure the same way)."""
+    studio.loop.reset_stats()
+    _say(f"measuring for {seconds:g} s with {who}")
+    cpu = _ThreadCPU()
+    t0 = time.time()
+    while time.time() - t0 < seconds:
+        drive.step()
+        time.sleep(0.25)
+    return {
+        "elapsed": time.time() - t0,
+        "stats": studio.loop.stats(),
+        "cpu_s_per_s_by_thread": cpu.per_s(),
         "scans_started": drive.scans,
         "scan_state_at_end": drive.scan_state(),
     }
