@@ -52,8 +52,8 @@ def markdown(reports: Sequence[dict[str, Any]]) -> str:
     lines += [
         "",
         "Success: φ ≥ 0.98 without a stop and the final pose within 3 mm / 3° of the simulator's "
-        "standard plane. Plane errors over every run (failed ones included); steady force: S1 "
-        "and S2 in contact after the first second, per-run mean and std averaged over the runs. "
+        "standard plane. Plane errors over every run (failed ones included); steady force: S2 "
+        "in contact after its first second, per-run mean and std averaged over the runs. "
         "Run j of every method has seed seed + j.",
         "",
     ]
