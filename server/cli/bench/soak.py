@@ -75,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="trace Python allocations from the end of the warm-up and report the lines that "
         "grew most (slows the scans)",
     )
+    parser.add_argument(
+        "--malloc-trim",
+        action="store_true",
+        help="after each scan also hand the C heap's free pages back to the OS (glibc "
+        "malloc_trim) and report the resident memory then (rss_trimmed_mb): growth that this "
+        "removes is heap fragmentation, not memory held",
+    )
 
 
 def rss_mb() -> float:
@@ -84,6 +91,18 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def malloc_trim() -> bool:
+    """Return the C heap's free pages to the OS (glibc); False where there is no glibc."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        return bool(ctypes.CDLL(name).malloc_trim(0)) if name else False
+    except (OSError, AttributeError):
+        return False
 
 
 def _call(base: str, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
@@ -168,6 +187,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 ticks=health["ticks"] - ticks0,
                 missed=health["missed_ticks"] - missed0,
             )
+            if args.malloc_trim:
+                malloc_trim()
+                row["rss_trimmed_mb"] = round(rss_mb(), 1)
             ticks0, missed0 = health["ticks"], health["missed_ticks"]
             rows.append(row)
             print(
@@ -270,6 +292,7 @@ def summarize(rows: list[dict[str, Any]], *, warmup: int, errors: list[str]) -> 
         "rss_mb_max": float(rss.max()) if n else None,
         "rss_growth_mb_after_warmup": round(float(rss[-1] - after), 1) if n else None,
         "rss_mb_per_scan_after_warmup": round(slope, 3) if np.isfinite(slope) else None,
+        **_trimmed(rows, warmup),
         "missed_ticks_per_100_scans": per100(missed),
         "missed_ticks_per_100_scans_first_half": per100(missed[:half]),
         "missed_ticks_per_100_scans_second_half": per100(missed[half:]),
@@ -307,4 +330,17 @@ def compare_with_cli(data: Path, rows: list[dict[str, Any]], args: argparse.Name
         "cli_disagreements": [
             r["seed"] for r, c in zip(rows, cli, strict=True) if r["success"] != c
         ],
+    }
+
+
+def _trimmed(rows: list[dict[str, Any]], warmup: int) -> dict[str, Any]:
+    """Resident memory after `malloc_trim` (with --malloc-trim): after warm-up, end, growth."""
+    trimmed = [r["rss_trimmed_mb"] for r in rows if "rss_trimmed_mb" in r]
+    if len(trimmed) != len(rows) or not rows:
+        return {}
+    after = trimmed[warmup - 1] if warmup > 0 else trimmed[0]
+    return {
+        "rss_trimmed_mb_after_warmup": after,
+        "rss_trimmed_mb_end": trimmed[-1],
+        "rss_trimmed_growth_mb_after_warmup": round(trimmed[-1] - after, 1),
     }
