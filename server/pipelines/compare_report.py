@@ -92,15 +92,19 @@ def write_figure(path: Path, reports: Sequence[dict[str, Any]]) -> Path:
                 ax_e.plot([x - width / 2.5, x + width / 2.5], [mean, mean], color="k", lw=1.5)
         ax_s.bar(xs, succ, width=width * 0.95, color=colors(c), label=rep["condition"])
         for x, s, n in zip(xs, succ, runs, strict=True):
-            ax_s.text(x, s + 0.02 * top_runs, f"{s}/{n}", ha="center", va="bottom", fontsize=7)
+            ax_s.text(
+                x, s + 0.02 * top_runs, f"{s}/{n}", ha="center", va="bottom", fontsize=7,
+                rotation=90 if n_cond > 2 else 0,  # side by side they would overlap
+            )  # fmt: skip
     for ax in (ax_s, ax_e):
         ax.set_xticks(range(len(methods)), [METHOD_NAMES.get(m, m) for m in methods])
-    ax_s.set_ylim(0, top_runs * 1.15)
+    ax_s.set_ylim(0, top_runs * (1.3 if n_cond > 2 else 1.15))
     ax_s.yaxis.get_major_locator().set_params(integer=True)
     ax_e.set_ylim(0, top_err)
     ax_s.set_ylabel("successes")
     ax_s.set_title("Successes per method and condition")
-    ax_s.legend(fontsize=7, loc="lower left")
+    # below the axes: full bars would hide a legend inside them
+    ax_s.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
     ax_e.axhline(3.0, color="r", ls="--", lw=1, label="3 mm tolerance")
     ax_e.set_ylabel("plane error (mm)")
     ax_e.set_title("Final plane error (dots: runs, bar: mean)")
