@@ -68,7 +68,7 @@ def write_heatmaps(out: Path, result: dict[str, Any]) -> list[Path]:
                 axes[1][j].text(
                     c["dx_mm"],
                     c["dy_mm"],
-                    "–" if e is None else f"{e:.0f}",
+                    "–" if e is None else f"{e:.1f}" if e < 10.0 else f"{e:.0f}",
                     ha="center",
                     va="center",
                     fontsize=7,
