@@ -30,6 +30,13 @@ def test_growth_is_counted_from_the_end_of_the_warm_up() -> None:
     assert out["missed_ticks_per_100_scans_second_half"] == 400.0
 
 
+def test_a_soak_stopped_inside_its_warm_up_still_sums_up() -> None:
+    rows = [_row(k, 700.0 + k, trimmed=650.0 + k) for k in range(2)]  # --minutes hit early
+    out = summarize(rows, warmup=3, errors=[])
+    assert out["rss_mb_after_warmup"] == 700.0 and out["rss_trimmed_mb_after_warmup"] == 650.0
+    assert out["rss_trimmed_growth_mb_after_warmup"] == 1.0
+
+
 def test_without_the_trim_option_there_are_no_trimmed_figures() -> None:
     out = summarize([_row(k, 700.0) for k in range(3)], warmup=1, errors=[])
     assert "rss_trimmed_mb_end" not in out and out["rss_growth_mb_after_warmup"] == 0.0

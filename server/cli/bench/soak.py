@@ -338,7 +338,8 @@ def _trimmed(rows: list[dict[str, Any]], warmup: int) -> dict[str, Any]:
     trimmed = [r["rss_trimmed_mb"] for r in rows if "rss_trimmed_mb" in r]
     if len(trimmed) != len(rows) or not rows:
         return {}
-    after = trimmed[warmup - 1] if warmup > 0 else trimmed[0]
+    # as `summarize` counts it: a soak stopped early (--minutes) may end inside its warm-up
+    after = trimmed[warmup - 1] if 0 < warmup <= len(trimmed) else trimmed[0]
     return {
         "rss_trimmed_mb_after_warmup": after,
         "rss_trimmed_mb_end": trimmed[-1],
