@@ -7,7 +7,10 @@ same skin surface the mesh is built from.
 
 from __future__ import annotations
 
+import atexit
 import functools
+import hashlib
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +37,45 @@ def marker_texture_file(marker_id: int, *, pixels: int = 240) -> str:
     rgb = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     path = Path(tempfile.mkdtemp(prefix="liverscan_aruco_")) / f"aruco_4x4_{marker_id}.png"
     cv2.imwrite(str(path), rgb)
+    return str(path)
+
+
+@functools.cache
+def _mesh_dir() -> Path:
+    """This process's folder of skin meshes (removed when the process ends)."""
+    path = Path(tempfile.mkdtemp(prefix="liverscan_mesh_"))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
+
+
+def skin_mesh_file(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """The skin mesh as a Wavefront OBJ file named by its content, written once per process.
+
+    pybullet keeps every mesh given as `vertices=` after its client disconnects (~2 MB for the
+    skin: a studio that builds a rig per scan grew by that much per scan), while a mesh file
+    is loaded once and cached by name. The file carries what pybullet's in-memory path uses,
+    so the camera renders the same pixels: normals = the normalised vertex positions and one
+    uv (0.5, 0.5) for every vertex.
+
+    Args:
+        vertices: (V, 3) phantom-frame vertices.
+        faces: (F, 3) vertex indices.
+    """
+    v = np.ascontiguousarray(vertices, dtype=float)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    digest = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:16]
+    path = _mesh_dir() / f"skin_{digest}.obj"
+    if not path.exists():
+        length = np.linalg.norm(v, axis=1, keepdims=True)
+        # btVector3::safeNormalize: a zero vector becomes (1, 0, 0)
+        n = np.where(length >= np.finfo(float).eps, v / np.maximum(length, 1e-300), [1.0, 0.0, 0.0])
+        lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+        lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in n.tolist()]
+        lines.append("vt 0.5 0.5")
+        lines += [f"f {a}/1/{a} {b}/1/{b} {c}/1/{c}" for a, b, c in (f + 1).tolist()]
+        tmp = path.with_suffix(".part")
+        tmp.write_text("\n".join(lines) + "\n")
+        tmp.replace(path)
     return str(path)
 
 
@@ -130,8 +172,7 @@ def build_world(phantom: Phantom, *, q0: np.ndarray | None = None) -> WorldHandl
     vertices, faces = phantom.skin_mesh_phantom()
     skin_vis = pb.createVisualShape(
         pb.GEOM_MESH,
-        vertices=vertices.tolist(),
-        indices=faces.reshape(-1).tolist(),
+        fileName=skin_mesh_file(vertices, faces),
         rgbaColor=[0.93, 0.76, 0.66, 1.0],
         physicsClientId=client,
     )
