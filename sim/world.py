@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import functools
 import hashlib
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -73,7 +74,8 @@ def skin_mesh_file(vertices: np.ndarray, faces: np.ndarray) -> str:
         lines += [f"vn {x!r} {y!r} {z!r}" for x, y, z in n.tolist()]
         lines.append("vt 0.5 0.5")
         lines += [f"f {a}/1/{a} {b}/1/{b} {c}/1/{c}" for a, b, c in (f + 1).tolist()]
-        tmp = path.with_suffix(".part")
+        path.parent.mkdir(parents=True, exist_ok=True)  # a forked child may have removed it
+        tmp = path.with_suffix(f".{os.getpid()}.part")
         tmp.write_text("\n".join(lines) + "\n")
         tmp.replace(path)
     return str(path)
