@@ -210,7 +210,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             diff = tracemalloc.take_snapshot().compare_to(snap0, "traceback")
             top = [
                 f"{d.size_diff / 1024:+.0f} KiB {d.count_diff:+d} blocks: "
-                + " < ".join(f"{Path(f.filename).name}:{f.lineno}" for f in d.traceback[:4])
+                # the allocating line first, then its callers (a traceback runs oldest first)
+                + " < ".join(
+                    f"{Path(f.filename).name}:{f.lineno}" for f in list(d.traceback)[::-1][:4]
+                )
                 for d in diff[:15]
             ]
             tracemalloc.stop()
