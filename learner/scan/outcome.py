@@ -59,13 +59,15 @@ class TickReport:
         stage: stage during this tick.
         phase: enBIP phase estimate phi (NaN outside S2).
         phase_velocity: enBIP phase velocity (NaN outside S2).
-        xi: (6,) image state of this tick's frame (NaN when not computed).
+        xi: (6,) image state the policy acted on (of frame `image_tick`; NaN when not computed).
         xi_error: Eq. (1) error to xi_r (NaN when not computed).
         waypoint: S1 waypoint index (-1 outside S1).
         force_n: filtered contact force along probe z.
         command: (4, 4) probe pose commanded this tick, or None.
         prediction: (D,) enBIP prediction y_pre in S2, or None.
-        mask: (256, 256) bool liver mask segmented this tick, or None.
+        mask: (256, 256) bool liver mask the policy acted on this tick, or None.
+        image_tick: the tick whose ultrasound frame `xi` and `mask` were segmented from (the
+            previous one with `ScanConfig.image_latency_ticks` = 1), -1 without them.
         message: a short note (why a stage changed, why the scan stopped).
     """
 
@@ -80,6 +82,7 @@ class TickReport:
     command: np.ndarray | None = None
     prediction: np.ndarray | None = None
     mask: np.ndarray | None = None
+    image_tick: int = -1
     message: str = ""
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -126,6 +127,14 @@ class ScanConfig:
         enbip_options: extra keyword options for `EnBIP.start`. S2 runs its default, the robust
             filter (`learner/NOTATION.md`, "Phase estimation beyond the paper"); the paper's filter
             for an ablation is ``{"filter": "paper", "weight_gain": 1.0}``.
+        image_latency_ticks: 1: S1 and S2 act on the image state of the previous tick's frame
+            while this tick's frame is segmented beside the rig's next tick (on a worker thread
+            when the segmenter allows it, see `ScanPolicy`); the pose is always this tick's.
+            0: segment this tick's frame before acting on it (the behaviour before #16). On
+            this 2-core machine the network (~20 ms) and the rig's servo and B-mode (~25 ms) in
+            series took the whole 50 ms tick: the studio's loop missed 61 % of its ticks during
+            a scan with no watcher (`liverscan bench studio --clients 0 --headless-clients`).
+            Real ultrasound pipelines have at least this latency.
     """
 
     strategy: Strategy = Strategy.A
@@ -159,6 +168,13 @@ class ScanConfig:
     end_hold_ticks: int = 60
     weight_gain: float = 0.3
     enbip_options: dict[str, Any] = field(default_factory=dict)
+    image_latency_ticks: int = 1
+
+    def __post_init__(self) -> None:
+        if self.image_latency_ticks not in (0, 1):
+            raise ValueError(
+                f"image_latency_ticks must be 0 or 1, got {self.image_latency_ticks!r}"
+            )
 
 
 def contact_force(obs: RigObservation) -> float:
@@ -223,6 +239,11 @@ class ScanPolicy:
         rng: random generator for the enBIP ensemble.
         imitation_factory: builds the S2 policy at the switch in place of enBIP's `Imitation`
             (a baseline of `learner.baselines`); S1, safety and the admittance stay the same.
+        segment_thread_safe: `segment` is a pure function of the frame that may run on another
+            thread (a network): with ``config.image_latency_ticks == 1`` it then runs on a
+            worker thread while the rig advances. Otherwise (the default; e.g. the simulator's
+            truth masks, which read the rig) it runs at once and its result is held back a
+            tick, so that the scan sees the same latency either way.
     """
 
     def __init__(
@@ -235,8 +256,14 @@ class ScanPolicy:
         config: ScanConfig | None = None,
         rng: np.random.Generator,
         imitation_factory: ImitationFactory | None = None,
+        segment_thread_safe: bool = False,
     ) -> None:
         self.rig = rig
+        self.segment_thread_safe = segment_thread_safe
+        self._seg_pool: ThreadPoolExecutor | None = None
+        # (tick, its (ξ, mask)) of the newest frame handed to segmentation
+        self._pending: tuple[int, Future[tuple[FloatArray, NDArray[np.bool_]]]] | None = None
+        self.image_tick = -1  # tick whose frame the last ξ came from
         self.imitation_factory = imitation_factory
         self.model = model
         self.segment = segment
@@ -287,6 +314,12 @@ class ScanPolicy:
     def request_stop(self, reason: str = "stopped by the operator") -> None:
         """Stop at the next tick: the probe is retracted, the outcome is STOPPED."""
         self._stop_request = reason
+
+    def close(self) -> None:
+        """End the segmentation worker thread (also done when the scan finishes)."""
+        pool, self._seg_pool = self._seg_pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def step(self, obs: RigObservation) -> TickReport:
         """React to one observation: at most one pose command, one report."""
@@ -432,8 +465,44 @@ class ScanPolicy:
         return self._report(obs, force, command=cmd)
 
     def _xi(self, obs: RigObservation) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """Image state ξ of this tick's frame (Sec. 2.1) and the segmented mask."""
-        frame = np.asarray(obs.ultrasound)
+        """Image state ξ and liver mask the policy acts on this tick (Sec. 2.1).
+
+        With ``image_latency_ticks == 1`` they are those of the previous tick's frame, and this
+        tick's frame is handed to segmentation for the next tick. When the previous tick
+        segmented no frame (the first S1 tick, after lost contact) this tick's own frame is
+        segmented at once. `image_tick` says which tick's frame the result belongs to.
+        """
+        frame = np.array(obs.ultrasound, copy=True)
+        if self.config.image_latency_ticks == 0:
+            self.image_tick = self.tick
+            return self._segment_frame(frame)
+        prev, self._pending = self._pending, None
+        if prev is not None:
+            result = prev[1].result()  # re-raises a segmentation error on this thread
+            if prev[0] == self.tick - 1:
+                self._pending = (self.tick, self._submit(frame))
+                self.image_tick = prev[0]
+                return result
+        result = self._segment_frame(frame)
+        done: Future[tuple[FloatArray, NDArray[np.bool_]]] = Future()
+        done.set_result(result)
+        self._pending = (self.tick, done)
+        self.image_tick = self.tick
+        return result
+
+    def _submit(self, frame: np.ndarray) -> Future[tuple[FloatArray, NDArray[np.bool_]]]:
+        if not self.segment_thread_safe:
+            fut: Future[tuple[FloatArray, NDArray[np.bool_]]] = Future()
+            try:
+                fut.set_result(self._segment_frame(frame))
+            except Exception as exc:  # raised on the next tick, as from the worker
+                fut.set_exception(exc)
+            return fut
+        if self._seg_pool is None:
+            self._seg_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-seg")
+        return self._seg_pool.submit(self._segment_frame, frame)
+
+    def _segment_frame(self, frame: np.ndarray) -> tuple[FloatArray, NDArray[np.bool_]]:
         if not np.any(frame):  # not coupled: nothing to segment
             return NOT_VISIBLE.copy(), np.zeros(frame.shape, dtype=bool)
         mask = np.asarray(self.segment(frame), dtype=bool)
@@ -488,6 +557,7 @@ class ScanPolicy:
                 xi_error=e,
                 waypoint=m,
                 mask=mask,
+                image_tick=self.image_tick,
                 message=f"Eq. (1) met at waypoint {m}",
             )
         if m + 1 >= len(self.path):
@@ -498,7 +568,16 @@ class ScanPolicy:
             )
         self.waypoint = m + 1
         cmd = self._command(obs, self.path.T_base_probe[m + 1], check_box=True)
-        return self._report(obs, force, xi=xi, xi_error=e, waypoint=m, command=cmd, mask=mask)
+        return self._report(
+            obs,
+            force,
+            xi=xi,
+            xi_error=e,
+            waypoint=m,
+            command=cmd,
+            mask=mask,
+            image_tick=self.image_tick,
+        )
 
     def _s2(self, obs: RigObservation, force: float) -> TickReport:
         """Algorithm 1, lines 20–32."""
@@ -547,6 +626,7 @@ class ScanPolicy:
             command=cmd,
             prediction=est.prediction,
             mask=mask,
+            image_tick=self.image_tick,
         )
 
     # -- commands and stops ----------------------------------------------------------------
@@ -615,6 +695,7 @@ class ScanPolicy:
 
     def _finish(self, obs: RigObservation, force: float, *, retracted: bool) -> TickReport:
         assert self._outcome is not None
+        self.close()
         self._retracted = retracted
         self._enter(Stage.DONE)
         self._tick_stage = Stage.DONE

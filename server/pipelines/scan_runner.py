@@ -375,6 +375,7 @@ def run_scan(
             config=cfg,
             rng=rng,
             imitation_factory=s2_factory,
+            segment_thread_safe=segmenter_factory is None,  # a loaded network, not the rig's truth
         )
         if hooks.on_policy is not None:
             hooks.on_policy(policy)
@@ -410,6 +411,7 @@ def run_scan(
         failure = ""
         obs = rig.observe()
         interrupted: ScanInterrupted | None = None
+        aligner = _MaskAligner()
         while True:
             if cancel is not None and cancel.cancelled and not policy.done:
                 policy.request_stop()
@@ -423,7 +425,8 @@ def run_scan(
                     if not landmarks_sent and policy.landmarks is not None:
                         rec.set_landmarks(policy.landmarks.base, source=LandmarkSource.ARUCO)
                         landmarks_sent = True
-                    rec.on_tick(obs, **_recorded_streams(policy, report, cfg))
+                    for sample in aligner.push(obs, report, _recorded_streams(policy, report, cfg)):
+                        rec.on_tick(sample)
                 except RecorderError as exc:  # disk full: the scan goes on, unrecorded
                     failed, failure, rec = rec, str(exc), None
             if opts.keep_trace:
@@ -444,6 +447,13 @@ def run_scan(
             if policy.done:
                 break
             obs = rig.tick()
+        policy.close()
+        if rec is not None:
+            try:
+                for sample in aligner.flush():
+                    rec.on_tick(sample)
+            except RecorderError as exc:
+                failed, failure, rec = rec, str(exc), None
         wall = time.perf_counter() - wall0
         duration = float(obs.t_s - t_start)
         result = policy.result if interrupted is None else _interrupted_result(policy, obs)
@@ -505,6 +515,43 @@ def run_scan(
             rec.abort()
         if own_rig:
             rig.close()
+
+
+class _MaskAligner:
+    """Records every tick with the mask and ξ of its own ultrasound frame.
+
+    With one tick of image latency (`ScanConfig.image_latency_ticks`) the policy segments the
+    frame of tick t while it acts at t + 1, so the mask of t arrives with the report of t + 1:
+    each tick's sample is held back one tick and written when its mask is known. The frame of
+    the last tick is never segmented (the scan ended): its sample has no mask.
+    """
+
+    def __init__(self) -> None:
+        self._held: tuple[int, Any] | None = None  # (tick, TickSample) not yet written
+
+    def push(self, obs: RigObservation, report: Any, streams: dict[str, Any]) -> list[Any]:
+        """The samples to write now, given this tick's observation, report and streams."""
+        from server.sessions.tick import TickSample
+
+        mask = streams.pop("liver_mask", None)
+        xi = streams.pop("image_state", None)
+        out = []
+        if self._held is not None:
+            tick, sample = self._held
+            if mask is not None and report.image_tick == tick:
+                sample = replace(sample, liver_mask=mask, image_state=xi)
+            out.append(sample)
+        own = mask is not None and report.image_tick == report.tick
+        sample = TickSample.from_observation(
+            obs, liver_mask=mask if own else None, image_state=xi if own else None, **streams
+        )
+        self._held = (report.tick, sample)
+        return out
+
+    def flush(self) -> list[Any]:
+        """The sample still held (the last tick's)."""
+        held, self._held = self._held, None
+        return [] if held is None else [held[1]]
 
 
 def _recorded_streams(policy: ScanPolicy, report: Any, cfg: Any) -> dict[str, Any]:

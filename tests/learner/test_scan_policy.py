@@ -20,6 +20,7 @@ from _scan_fake_rig import (
 )
 
 from learner.enbip import EnBIP
+from learner.image_state import image_state
 from learner.scan import (
     MarkerNotFound,
     Outcome,
@@ -43,14 +44,24 @@ def model() -> ScanModel:
     return make_model()
 
 
-def _run(model, rig, *, config=None, hook=None, seed=0, seg=segment):
+def _run(
+    model, rig, *, config=None, hook=None, seed=0, seg=segment, thread_safe=False, frames=None
+):
     policy = ScanPolicy(
-        rig, model, seg, T_base_camera(), config=config, rng=np.random.default_rng(seed)
+        rig,
+        model,
+        seg,
+        T_base_camera(),
+        config=config,
+        rng=np.random.default_rng(seed),
+        segment_thread_safe=thread_safe,
     )
     reports = []
 
     def on_tick(obs, report):
         reports.append(report)
+        if frames is not None:
+            frames.append(np.array(obs.ultrasound, copy=True))
         if hook is not None:
             hook(rig, policy, report)
 
@@ -287,3 +298,78 @@ def test_strategy_masks_and_model_metadata() -> None:
     )
     with pytest.raises(ScanModelError, match="D = 6"):
         ScanModel.from_enbip(bad)
+
+
+def test_the_policy_acts_on_the_previous_ticks_frame_with_one_tick_of_latency(model) -> None:
+    frames: list[np.ndarray] = []
+    result, reports = _run(model, FakeRig(seed=1), frames=frames)
+    assert result.outcome is Outcome.COMPLETED, result.message
+    seen = [r for r in reports if r.mask is not None]
+    assert len(seen) > 50
+    lagged = 0
+    for r in seen:
+        # the mask and ξ are those of frame `image_tick`: the previous tick's, or this tick's
+        # own when the previous tick segmented nothing (the first S1 tick)
+        assert r.image_tick in (r.tick - 1, r.tick)
+        np.testing.assert_array_equal(r.mask, segment(frames[r.image_tick]))
+        np.testing.assert_array_equal(r.xi, image_state(segment(frames[r.image_tick])))
+        lagged += r.image_tick == r.tick - 1
+    assert lagged >= len(seen) - 2
+    first_s1 = next(r for r in reports if r.stage is Stage.S1)
+    assert first_s1.image_tick == first_s1.tick
+
+
+def test_latency_zero_segments_each_tick_before_acting_on_it(model) -> None:
+    frames: list[np.ndarray] = []
+    result, reports = _run(
+        model, FakeRig(seed=1), config=ScanConfig(image_latency_ticks=0), frames=frames
+    )
+    assert result.outcome is Outcome.COMPLETED, result.message
+    seen = [r for r in reports if r.mask is not None]
+    assert seen and all(r.image_tick == r.tick for r in seen)
+    for r in seen:
+        np.testing.assert_array_equal(r.mask, segment(frames[r.tick]))
+    with pytest.raises(ValueError, match="image_latency_ticks"):
+        ScanConfig(image_latency_ticks=2)
+
+
+def test_segmenting_on_the_worker_thread_gives_the_same_scan_as_inline(model) -> None:
+    import threading
+
+    threads: set[str] = set()
+
+    def seg(frame):
+        threads.add(threading.current_thread().name)
+        return segment(frame)
+
+    inline, a = _run(model, FakeRig(seed=3), seg=seg)
+    assert threads == {threading.current_thread().name}
+    threads.clear()
+    worker, b = _run(model, FakeRig(seed=3), seg=seg, thread_safe=True)
+    assert any(name.startswith("scan-seg") for name in threads)
+    assert (inline.outcome, inline.ticks, inline.inference_steps) == (
+        worker.outcome,
+        worker.ticks,
+        worker.inference_steps,
+    )
+    assert inline.final_phase == worker.final_phase
+    np.testing.assert_array_equal(inline.T_base_probe_final, worker.T_base_probe_final)
+    for ra, rb in zip(a, b, strict=True):
+        assert ra.image_tick == rb.image_tick
+        np.testing.assert_array_equal(ra.xi, rb.xi)
+
+
+def test_a_segmentation_error_on_the_worker_thread_stops_the_scan(model) -> None:
+    calls = {"n": 0}
+
+    def flaky(frame):
+        calls["n"] += 1
+        if calls["n"] > 5:
+            raise RuntimeError("segmentation network crashed")
+        return segment(frame)
+
+    rig = FakeRig(seed=9)
+    result, _ = _run(model, rig, seg=flaky, thread_safe=True)
+    assert result.outcome is Outcome.ERROR
+    assert "segmentation network crashed" in result.message
+    _assert_retracted(rig)
