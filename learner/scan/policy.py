@@ -29,9 +29,8 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -227,6 +226,36 @@ class _Stop(Exception):
         self.message = message
 
 
+class _Result(Protocol):
+    def result(self) -> tuple[FloatArray, NDArray[np.bool_]]: ...
+
+
+class _Done:
+    """A segmentation result (or its error) known already."""
+
+    def __init__(
+        self, value: tuple[FloatArray, NDArray[np.bool_]] | None, error: Exception | None = None
+    ) -> None:
+        self._value, self._error = value, error
+
+    def result(self) -> tuple[FloatArray, NDArray[np.bool_]]:
+        if self._error is not None:
+            raise self._error
+        assert self._value is not None
+        return self._value
+
+
+class _Segmenting:
+    """A frame a pipelined segmenter is working on; `result()` waits for its (ξ, mask)."""
+
+    def __init__(self, pending: Any) -> None:
+        self._pending = pending
+
+    def result(self) -> tuple[FloatArray, NDArray[np.bool_]]:
+        mask = np.asarray(self._pending.result(), dtype=bool)
+        return image_state(mask), mask
+
+
 class ScanPolicy:
     """Algorithm 1 as a state machine; call :meth:`step` once per tick.
 
@@ -239,11 +268,13 @@ class ScanPolicy:
         rng: random generator for the enBIP ensemble.
         imitation_factory: builds the S2 policy at the switch in place of enBIP's `Imitation`
             (a baseline of `learner.baselines`); S1, safety and the admittance stay the same.
-        segment_thread_safe: `segment` is a pure function of the frame that may run on another
-            thread (a network): with ``config.image_latency_ticks == 1`` it then runs on a
-            worker thread while the rig advances. Otherwise (the default; e.g. the simulator's
-            truth masks, which read the rig) it runs at once and its result is held back a
-            tick, so that the scan sees the same latency either way.
+
+    With ``config.image_latency_ticks == 1`` a `segment` that also has ``submit(frame)``
+    (returning something whose ``result()`` is the mask, e.g. `learner.seg.worker.SegWorker`,
+    the network in a process of its own) gets each frame as soon as the policy has acted, and
+    the mask is collected on the next tick: the network runs while the rig advances. A plain
+    function (e.g. the simulator's truth masks, which read the rig) runs at once and its result
+    is held back a tick, so the scan sees the same latency either way.
     """
 
     def __init__(
@@ -256,13 +287,10 @@ class ScanPolicy:
         config: ScanConfig | None = None,
         rng: np.random.Generator,
         imitation_factory: ImitationFactory | None = None,
-        segment_thread_safe: bool = False,
     ) -> None:
         self.rig = rig
-        self.segment_thread_safe = segment_thread_safe
-        self._seg_pool: ThreadPoolExecutor | None = None
         # (tick, its (ξ, mask)) of the newest frame handed to segmentation
-        self._pending: tuple[int, Future[tuple[FloatArray, NDArray[np.bool_]]]] | None = None
+        self._pending: tuple[int, _Result] | None = None
         self.image_tick = -1  # tick whose frame the last ξ came from
         self.imitation_factory = imitation_factory
         self.model = model
@@ -316,10 +344,11 @@ class ScanPolicy:
         self._stop_request = reason
 
     def close(self) -> None:
-        """End the segmentation worker thread (also done when the scan finishes)."""
-        pool, self._seg_pool = self._seg_pool, None
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        """Collect the frame still being segmented, if any (also done when the scan ends)."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            with contextlib.suppress(Exception):  # the scan is over: its error no longer matters
+                pending[1].result()
 
     def step(self, obs: RigObservation) -> TickReport:
         """React to one observation: at most one pose command, one report."""
@@ -484,23 +513,18 @@ class ScanPolicy:
                 self.image_tick = prev[0]
                 return result
         result = self._segment_frame(frame)
-        done: Future[tuple[FloatArray, NDArray[np.bool_]]] = Future()
-        done.set_result(result)
-        self._pending = (self.tick, done)
+        self._pending = (self.tick, _Done(result))
         self.image_tick = self.tick
         return result
 
-    def _submit(self, frame: np.ndarray) -> Future[tuple[FloatArray, NDArray[np.bool_]]]:
-        if not self.segment_thread_safe:
-            fut: Future[tuple[FloatArray, NDArray[np.bool_]]] = Future()
+    def _submit(self, frame: np.ndarray) -> _Result:
+        submit = getattr(self.segment, "submit", None)
+        if not np.any(frame) or submit is None:
             try:
-                fut.set_result(self._segment_frame(frame))
-            except Exception as exc:  # raised on the next tick, as from the worker
-                fut.set_exception(exc)
-            return fut
-        if self._seg_pool is None:
-            self._seg_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-seg")
-        return self._seg_pool.submit(self._segment_frame, frame)
+                return _Done(self._segment_frame(frame))
+            except Exception as exc:  # raised on the next tick, as from the network
+                return _Done(None, exc)
+        return _Segmenting(submit(frame))
 
     def _segment_frame(self, frame: np.ndarray) -> tuple[FloatArray, NDArray[np.bool_]]:
         if not np.any(frame):  # not coupled: nothing to segment

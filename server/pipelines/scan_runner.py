@@ -18,8 +18,10 @@ never given to the policy.
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
@@ -113,6 +115,71 @@ def load_segmenter(
     except SegModelError as exc:
         raise ScanSetupError(str(exc)) from None
     return seg.predict, path.name
+
+
+_WORKERS: dict[tuple[str, int], Any] = {}  # the segmentation process kept between scans
+_WORKERS_LOCK = threading.Lock()
+
+
+def segmenter_process(model_dir: Path, *, threads: int = 1) -> Any:
+    """The segmentation network in a child process (`learner.seg.worker.SegWorker`), kept for
+    the next scan: the scan policy hands it each frame and the network runs while the rig
+    advances. One at a time: another model (or a dead process) replaces it.
+
+    Raises:
+        ScanSetupError: the process cannot be started.
+    """
+    from learner.seg.worker import SegWorker, SegWorkerError
+
+    key = (str(Path(model_dir).resolve()), int(threads))
+    with _WORKERS_LOCK:
+        worker = _WORKERS.get(key)
+        if worker is not None and worker.alive:
+            return worker
+        if not _WORKERS:
+            atexit.register(close_segmenter_processes)
+        for other in _WORKERS.values():
+            other.close()
+        _WORKERS.clear()
+        try:
+            worker = SegWorker(model_dir, threads=threads)
+        except SegWorkerError as exc:
+            raise ScanSetupError(str(exc)) from None
+        _WORKERS[key] = worker
+        return worker
+
+
+def close_segmenter_processes() -> None:
+    """End the kept segmentation process (at exit, or to free its memory)."""
+    with _WORKERS_LOCK:
+        for worker in _WORKERS.values():
+            worker.close()
+        _WORKERS.clear()
+
+
+def prepare_segmenter(root: DataRoot | str | Path, config: ScanRunConfig) -> None:
+    """Start the segmentation process of a scan about to run and wait until its model is
+    loaded (~3 s the first time), so that the scan's loop does not wait for it mid-scan.
+
+    Raises:
+        NotFound: no such model.  ScanSetupError: it cannot be loaded.
+    """
+    from learner.seg.worker import SegWorkerError
+
+    if config.seg_model == TRUTH_MASKS:
+        return
+    data = as_root(root)
+    seg_model = config.seg_model
+    if not seg_model:
+        meta_file = data.enbip_model(config.model) / ENBIP_META
+        try:
+            seg_model = json.loads(meta_file.read_text()).get("seg_model")
+        except (OSError, ValueError, AttributeError):
+            seg_model = None
+    try:
+        segmenter_process(data.seg_model(seg_model), threads=config.seg_threads).wait_ready()
+    except SegWorkerError as exc:
+        raise ScanSetupError(str(exc)) from None
 
 
 # ---- hand-eye calibration ----------------------------------------------------------------------
@@ -340,9 +407,10 @@ def run_scan(
         segmenter_factory = truth_masks
         seg_id = TRUTH_MASKS
     if segmenter_factory is None:
-        segment, seg_id = load_segmenter(
-            data, opts.seg_model or meta.get("seg_model"), threads=opts.seg_threads
-        )
+        seg_path = data.seg_model(opts.seg_model or meta.get("seg_model"))
+        # loaded here first, so that a bad model is refused before the arm moves
+        _, seg_id = load_segmenter(data, str(seg_path), threads=opts.seg_threads)
+        segment = segmenter_process(seg_path, threads=opts.seg_threads)
     cfg = opts.scan_config()
     from server.pipelines.baselines import imitation_factory_for
 
@@ -363,6 +431,7 @@ def run_scan(
         segment = segmenter_factory(rig)
     assert segment is not None
     rec = None
+    policy: ScanPolicy | None = None
     try:
         cal, _ = load_or_calibrate(data, rig, recalibrate=opts.recalibrate, seed=0)
         cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
@@ -375,7 +444,6 @@ def run_scan(
             config=cfg,
             rng=rng,
             imitation_factory=s2_factory,
-            segment_thread_safe=segmenter_factory is None,  # a loaded network, not the rig's truth
         )
         if hooks.on_policy is not None:
             hooks.on_policy(policy)
@@ -513,6 +581,8 @@ def run_scan(
     finally:
         if rec is not None:
             rec.abort()
+        if policy is not None:
+            policy.close()  # the frame still being segmented, so the process is free
         if own_rig:
             rig.close()
 
@@ -801,13 +871,16 @@ __all__ = [
     "as_root",
     "calibration_path",
     "check_placement",
+    "close_segmenter_processes",
     "enbip_dirs",
     "load_or_calibrate",
     "load_scan_model",
     "load_segmenter",
     "plane_error_split",
     "pose_error",
+    "prepare_segmenter",
     "run_calibration",
     "run_scan",
+    "segmenter_process",
     "truth_masks",
 ]

@@ -44,17 +44,9 @@ def model() -> ScanModel:
     return make_model()
 
 
-def _run(
-    model, rig, *, config=None, hook=None, seed=0, seg=segment, thread_safe=False, frames=None
-):
+def _run(model, rig, *, config=None, hook=None, seed=0, seg=segment, frames=None):
     policy = ScanPolicy(
-        rig,
-        model,
-        seg,
-        T_base_camera(),
-        config=config,
-        rng=np.random.default_rng(seed),
-        segment_thread_safe=thread_safe,
+        rig, model, seg, T_base_camera(), config=config, rng=np.random.default_rng(seed)
     )
     reports = []
 
@@ -333,33 +325,43 @@ def test_latency_zero_segments_each_tick_before_acting_on_it(model) -> None:
         ScanConfig(image_latency_ticks=2)
 
 
-def test_segmenting_on_the_worker_thread_gives_the_same_scan_as_inline(model) -> None:
-    import threading
+class _Pipelined:
+    """A segmenter with `submit`, like `learner.seg.worker.SegWorker`: the frame is segmented
+    on another thread and collected by `result()`; it records what overlapped."""
 
-    threads: set[str] = set()
+    def __init__(self, fn) -> None:
+        import concurrent.futures
 
-    def seg(frame):
-        threads.add(threading.current_thread().name)
-        return segment(frame)
+        self.fn = fn
+        self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+        self.submitted = 0
 
-    inline, a = _run(model, FakeRig(seed=3), seg=seg)
-    assert threads == {threading.current_thread().name}
-    threads.clear()
-    worker, b = _run(model, FakeRig(seed=3), seg=seg, thread_safe=True)
-    assert any(name.startswith("scan-seg") for name in threads)
+    def __call__(self, frame):
+        return self.fn(frame)
+
+    def submit(self, frame):
+        self.submitted += 1
+        return self.pool.submit(self.fn, np.array(frame, copy=True))
+
+
+def test_a_pipelined_segmenter_gives_the_same_scan_as_inline_segmentation(model) -> None:
+    inline, a = _run(model, FakeRig(seed=3))
+    seg = _Pipelined(segment)
+    piped, b = _run(model, FakeRig(seed=3), seg=seg)
+    assert seg.submitted > 50  # the frames went through submit, not the call
     assert (inline.outcome, inline.ticks, inline.inference_steps) == (
-        worker.outcome,
-        worker.ticks,
-        worker.inference_steps,
+        piped.outcome,
+        piped.ticks,
+        piped.inference_steps,
     )
-    assert inline.final_phase == worker.final_phase
-    np.testing.assert_array_equal(inline.T_base_probe_final, worker.T_base_probe_final)
+    assert inline.final_phase == piped.final_phase
+    np.testing.assert_array_equal(inline.T_base_probe_final, piped.T_base_probe_final)
     for ra, rb in zip(a, b, strict=True):
         assert ra.image_tick == rb.image_tick
         np.testing.assert_array_equal(ra.xi, rb.xi)
 
 
-def test_a_segmentation_error_on_the_worker_thread_stops_the_scan(model) -> None:
+def test_a_segmentation_error_in_the_pipeline_stops_the_scan(model) -> None:
     calls = {"n": 0}
 
     def flaky(frame):
@@ -369,7 +371,7 @@ def test_a_segmentation_error_on_the_worker_thread_stops_the_scan(model) -> None
         return segment(frame)
 
     rig = FakeRig(seed=9)
-    result, _ = _run(model, rig, seg=flaky, thread_safe=True)
+    result, _ = _run(model, rig, seg=_Pipelined(flaky))
     assert result.outcome is Outcome.ERROR
     assert "segmentation network crashed" in result.message
     _assert_retracted(rig)
