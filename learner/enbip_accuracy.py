@@ -48,6 +48,8 @@ class Accuracy:
         pred_observed: normalised RMS one-step prediction error, observed dimensions.
         pred_unobserved: the same over unobserved dimensions (NaN if every run observes all).
         runs: number of runs R.
+        phase_mae_by_decile: ``(10,)`` mean |φ̄_t − t/(T−1)| over the steps whose normalised
+            time lies in each tenth of the run (where along the demos the error is made).
     """
 
     phase_mae: float
@@ -56,11 +58,13 @@ class Accuracy:
     pred_observed: float
     pred_unobserved: float
     runs: int
+    phase_mae_by_decile: tuple[float, ...] = ()
 
-    def as_dict(self, prefix: str = "") -> dict[str, float]:
+    def as_dict(self, prefix: str = "") -> dict[str, Any]:
         """The figures as a flat JSON-ready dict, keys prefixed."""
         runs = self.phase_mae_runs
         return {
+            f"{prefix}phase_mae_by_decile": [round(v, 5) for v in self.phase_mae_by_decile],
             f"{prefix}phase_mae": self.phase_mae,
             f"{prefix}phase_mae_final": self.phase_mae_final,
             f"{prefix}phase_mae_run_std": float(runs.std()) if runs.size else float("nan"),
@@ -78,10 +82,12 @@ class _Tally:
     obs_n: list[int]
     hid_sq: list[float]
     hid_n: list[int]
+    decile_sum: NDArray[np.float64]
+    decile_n: NDArray[np.float64]
 
     @classmethod
     def empty(cls) -> _Tally:
-        return cls([], [], [], [], [], [])
+        return cls([], [], [], [], [], [], np.zeros(10), np.zeros(10))
 
     def add(
         self, model: EnBIP, y: FloatArray, mask: NDArray[np.bool_], rng: Any, **kw: Any
@@ -99,6 +105,9 @@ class _Tally:
         _, spread = model.distribution(truth)
         scale = np.maximum(spread.mean(axis=0), 1e-12)
         err = ((pred[:-1] - y[1:]) / scale) ** 2  # (T-1, D)
+        decile = np.minimum((truth * 10).astype(int), 9)
+        self.decile_sum += np.bincount(decile, weights=np.abs(phase - truth), minlength=10)
+        self.decile_n += np.bincount(decile, minlength=10)
         self.phase.append(float(np.mean(np.abs(phase - truth))))
         self.final.append(abs(float(phase[-1]) - 1.0))
         self.obs_sq.append(float(err[:, mask].sum()))
@@ -115,6 +124,9 @@ class _Tally:
             pred_observed=float(np.sqrt(sum(self.obs_sq) / max(sum(self.obs_n), 1))),
             pred_unobserved=float(np.sqrt(sum(self.hid_sq) / hid_n)) if hid_n else float("nan"),
             runs=len(self.phase),
+            phase_mae_by_decile=tuple(
+                float(v) for v in self.decile_sum / np.maximum(self.decile_n, 1)
+            ),
         )
 
 

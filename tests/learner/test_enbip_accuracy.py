@@ -103,6 +103,11 @@ def test_leave_one_out_runs_every_fold() -> None:
     acc = leave_one_out_accuracy(demos, strategies=("A", "B"), max_folds=3)
     assert acc.runs == 6 and acc.phase_mae_runs.shape == (6,)
     assert acc.phase_mae < 0.1 and np.isfinite(acc.pred_observed + acc.pred_unobserved)
+    # the tenths of normalised time: the same errors, split by where in the runs they fell
+    dec = np.asarray(acc.phase_mae_by_decile)
+    assert dec.shape == (10,) and np.all(dec >= 0)
+    assert dec.min() < acc.phase_mae < dec.max()
+    assert acc.as_dict("x_")["x_phase_mae_by_decile"] == [round(v, 5) for v in dec]
 
 
 def test_few_demos_robust_filter_beats_the_paper_filter_and_the_weight_gain_helps() -> None:

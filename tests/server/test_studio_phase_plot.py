@@ -28,3 +28,23 @@ def test_phase_plot_data_has_the_estimate_and_the_true_progress_per_tick() -> No
     np.testing.assert_allclose(vel, [0.0, 0.08, 0.08, 0.08])  # φ̇ × 20
     np.testing.assert_allclose(progress, [0.0, 0.0, 0.12, 0.24])  # S1 has none: 0
     np.testing.assert_allclose(truth, [0.0, 0.0, 0.11, 0.22])
+
+
+def test_the_plot_columns_are_built_once_per_tick_for_every_browser() -> None:
+    from collections import deque
+
+    from server.studio.ui.scan import SharedPlots
+
+    history: deque = deque(
+        {"t_s": 0.05 * k, "stage": "s2", "phase": 0.01 * k, "xi_error": 0.1} for k in range(5)
+    )
+    shared = SharedPlots()
+    first = shared.get(history)
+    assert first is not None and shared.get(history) is first  # a second browser: no rebuild
+    phase, (t, err) = first
+    assert all(c.dtype == np.float32 for c in (*phase, t, err))
+    np.testing.assert_allclose(phase[1], [0.0, 0.01, 0.02, 0.03, 0.04], rtol=1e-6)
+    history.append({"t_s": 0.25, "stage": "s2", "phase": 0.05, "xi_error": math.nan})
+    second = shared.get(history)
+    assert second is not first and second[1][1][-1] == 0.0 and len(second[1][0]) == 6
+    assert SharedPlots().get(deque([history[0]])) is None  # one tick: nothing to plot yet

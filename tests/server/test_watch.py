@@ -222,6 +222,11 @@ def test_many_non_rendering_watchers_all_get_frames_while_the_loop_ticks(
     rs = studio_with_watchers
     url = rs.viser_url.replace("http://", "ws://")
     n = 10
+    # nobody watches yet: the UI thread passes the snapshots over (no JPEG, no scene updates)
+    assert not rs.ui._all_panels()
+    sent0, idle0 = rs.ui.frames_sent, rs.ui.idle_frames
+    time.sleep(1.0)
+    assert rs.ui.frames_sent == sent0 and rs.ui.idle_frames > idle0 + 5
 
     async def slow_watcher(stop: asyncio.Event) -> int:
         """Connects like a browser, then takes one window a second (a stalled tab)."""

@@ -55,6 +55,7 @@ class StudioUI:
         self._generation = -1
         self.frames_sent = 0
         self.frames_skipped = 0  # frames a browser missed because it had not taken the last
+        self.idle_frames = 0  # snapshots passed over while no browser was connected
         self.frames = FrameMaker()
         self.governor = RateGovernor(max_hz=UI_RATE_HZ)
         self._trail_drawn = 0
@@ -135,6 +136,10 @@ class StudioUI:
                 continue
             last_tick = snap.tick
             n += 1
+            if not self._all_panels():  # nobody watches: no scene or image work beside the loop
+                self.frames.track(snap)
+                self.idle_frames += 1
+                continue
             try:
                 self._draw(snap, plots=(n % PLOT_EVERY == 0))
             except Exception:

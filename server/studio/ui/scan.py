@@ -67,6 +67,38 @@ def phase_plot_data(history: list[dict[str, Any]]) -> tuple[np.ndarray, ...]:
     )
 
 
+class SharedPlots:
+    """The scan plots' columns, built once per new tick for every browser (UI thread).
+
+    Every browser shows the same history: with 30 watchers, building the columns per browser
+    from the whole history was 30 times the work. The columns are float32, half the bytes each
+    browser receives.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple[int, int, float] | None = None
+        self._value: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]] | None = None
+
+    def get(
+        self, history: Any
+    ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]] | None:
+        """(phase plot columns, image-state error columns) of a scan history, None if short."""
+        hist = list(history)
+        if len(hist) < 2:
+            return None
+        key = (id(history), len(hist), float(hist[-1].get("t_s", 0.0)))
+        if key != self._key or self._value is None:
+            phase = tuple(c.astype(np.float32) for c in phase_plot_data(hist))
+            t = np.array([h["t_s"] for h in hist], dtype=np.float32)
+            err = np.array([_nan(h.get("xi_error")) for h in hist])
+            self._value = (phase, (t, np.nan_to_num(err).astype(np.float32)))
+            self._key = key
+        return self._value
+
+
+SHARED_PLOTS: dict[int, SharedPlots] = {}  # one per studio (by id of its scans manager)
+
+
 class ScanTab:
     """Autonomous scans for one browser."""
 
@@ -124,6 +156,7 @@ class ScanTab:
         )
         self.result_md = gui.add_markdown("")
         self._last_stage = ""
+        self._plotted: Any = None  # the shared columns this browser was sent last
         guard(self.refresh_models)()
         ctx.subscribe(StudioEvent.MODELS_CHANGED, lambda event: self.refresh_models())
         ctx.subscribe(StudioEvent.JOB_FINISHED, lambda event: self.refresh_gate())
@@ -217,13 +250,13 @@ class ScanTab:
             self._plot()
 
     def _plot(self) -> None:
-        hist = list(self.studio.scans.history)
-        if len(hist) < 2:
+        scans = self.studio.scans
+        shared = SHARED_PLOTS.setdefault(id(scans), SharedPlots())
+        got = shared.get(scans.history)
+        if got is None or got is self._plotted:
             return
-        self.phase_plot.data = phase_plot_data(hist)
-        t = np.array([h["t_s"] for h in hist])
-        err = np.array([_nan(h.get("xi_error")) for h in hist])
-        self.err_plot.data = (t, np.nan_to_num(err))
+        self.phase_plot.data, self.err_plot.data = got
+        self._plotted = got
 
     def _show_result(self, scan_id: str) -> None:
         try:

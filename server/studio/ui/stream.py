@@ -61,8 +61,9 @@ class FrameMaker:
         self._f: deque[float] = deque()
         self.frames = 0
 
-    def make(self, snap: Any, mask: np.ndarray | None) -> LiveFrame:
-        """Encode the view and extend the force window with this snapshot."""
+    def track(self, snap: Any) -> None:
+        """Extend the force window with this snapshot (also while nobody watches, so that a
+        browser joining mid-scan sees the last seconds)."""
         obs = snap.obs
         t = float(obs.t_s)
         if self._t and t < self._t[-1]:  # a new rig: its clock starts again
@@ -73,6 +74,11 @@ class FrameMaker:
         while self._t and self._t[0] < t - self.window_s:
             self._t.popleft()
             self._f.popleft()
+
+    def make(self, snap: Any, mask: np.ndarray | None) -> LiveFrame:
+        """Encode the view and extend the force window with this snapshot."""
+        obs = snap.obs
+        self.track(snap)
         self.frames += 1
         return LiveFrame(
             tick=int(snap.tick),
