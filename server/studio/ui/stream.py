@@ -83,8 +83,8 @@ class FrameMaker:
         return LiveFrame(
             tick=int(snap.tick),
             us_jpeg=encode_jpeg(overlay_mask(np.asarray(obs.ultrasound), mask)),
-            force_t_s=np.fromiter(self._t, dtype=float, count=len(self._t)),
-            force_n=np.fromiter(self._f, dtype=float, count=len(self._f)),
+            force_t_s=np.fromiter(self._t, dtype=np.float32, count=len(self._t)),
+            force_n=np.fromiter(self._f, dtype=np.float32, count=len(self._f)),
         )
 
 
