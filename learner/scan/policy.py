@@ -127,8 +127,9 @@ class ScanConfig:
             filter (`learner/NOTATION.md`, "Phase estimation beyond the paper"); the paper's filter
             for an ablation is ``{"filter": "paper", "weight_gain": 1.0}``.
         image_latency_ticks: 1: S1 and S2 act on the image state of the previous tick's frame
-            while this tick's frame is segmented beside the rig's next tick (on a worker thread
-            when the segmenter allows it, see `ScanPolicy`); the pose is always this tick's.
+            while this tick's frame is segmented beside the rig's next tick (by a segmenter with
+            `submit`, e.g. the network in its own process, see `ScanPolicy`); the pose is always
+            this tick's.
             0: segment this tick's frame before acting on it (the behaviour before #16). On
             this 2-core machine the network (~20 ms) and the rig's servo and B-mode (~25 ms) in
             series took the whole 50 ms tick: the studio's loop missed 61 % of its ticks during
