@@ -191,10 +191,9 @@ class ScanManager:
                 load_or_fit_baseline(DataRoot(self.data_root), model_dir, config.method)
             try:  # the segmentation process loads its model here (~3 s once), not mid-scan
                 scan_runner.prepare_segmenter(self.data_root, config)
-            except NotFound as exc:
-                raise Unavailable(str(exc)) from None
-            except scan_runner.ScanSetupError as exc:
-                raise Unavailable(f"the segmentation model cannot be used: {exc}") from None
+            except (NotFound, scan_runner.ScanSetupError) as exc:
+                # the scan reports it as its setup failure, in the same words as `scan`
+                log.info("segmentation not prepared before the scan: %s", exc)
             scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
             record: dict[str, Any] = {
                 "id": scan_id,

@@ -136,9 +136,13 @@ class StudioUI:
                 continue
             last_tick = snap.tick
             n += 1
-            if not self._all_panels():  # nobody watches: no scene or image work beside the loop
+            if not self._all_panels():  # nobody watches: no image or per-tick scene work
                 self.frames.track(snap)
                 self.idle_frames += 1
+                try:  # the scan's plan and paths stay current (a few times a second at most)
+                    self._draw_paths(snap)
+                except Exception:
+                    log.exception("UI update failed")
                 continue
             try:
                 self._draw(snap, plots=(n % PLOT_EVERY == 0))
