@@ -99,6 +99,11 @@ class SegWorker:
         self._lock = threading.Lock()
 
     @property
+    def ready(self) -> bool:
+        """Whether the child has said its model is loaded (see `wait_ready`)."""
+        return self._ready and self.alive
+
+    @property
     def alive(self) -> bool:
         """Whether the child is running and in step (a failed frame kills it)."""
         return self._proc.poll() is None

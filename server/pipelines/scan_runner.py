@@ -169,17 +169,28 @@ def prepare_segmenter(root: DataRoot | str | Path, config: ScanRunConfig) -> Non
     if config.seg_model == TRUTH_MASKS:
         return
     data = as_root(root)
-    seg_model = config.seg_model
-    if not seg_model:
-        meta_file = data.enbip_model(config.model) / ENBIP_META
+    meta: dict[str, Any] = {}
+    if not config.seg_model:
         try:
-            seg_model = json.loads(meta_file.read_text()).get("seg_model")
-        except (OSError, ValueError, AttributeError):
-            seg_model = None
+            meta = json.loads((data.enbip_model(config.model) / ENBIP_META).read_text())
+        except (OSError, ValueError):
+            meta = {}
+    path = scan_seg_model(data, config.seg_model, meta)
     try:
-        segmenter_process(data.seg_model(seg_model), threads=config.seg_threads).wait_ready()
+        segmenter_process(path, threads=config.seg_threads).wait_ready()
     except SegWorkerError as exc:
         raise ScanSetupError(str(exc)) from None
+
+
+def scan_seg_model(data: DataRoot, seg_model: str | None, enbip_meta: Any) -> Path:
+    """The segmentation model folder of a scan: the one asked for, else the one the enBIP
+    model was trained with, else the newest.
+
+    Raises:
+        NotFound: no such model.
+    """
+    trained = enbip_meta.get("seg_model") if isinstance(enbip_meta, dict) else None
+    return data.seg_model(seg_model or trained)
 
 
 # ---- hand-eye calibration ----------------------------------------------------------------------
@@ -407,10 +418,11 @@ def run_scan(
         segmenter_factory = truth_masks
         seg_id = TRUTH_MASKS
     if segmenter_factory is None:
-        seg_path = data.seg_model(opts.seg_model or meta.get("seg_model"))
-        # loaded here first, so that a bad model is refused before the arm moves
-        _, seg_id = load_segmenter(data, str(seg_path), threads=opts.seg_threads)
-        segment = segmenter_process(seg_path, threads=opts.seg_threads)
+        seg_path = scan_seg_model(data, opts.seg_model, meta)
+        worker = segmenter_process(seg_path, threads=opts.seg_threads)
+        if not worker.ready:  # loaded here too, so that a bad model is refused before the arm moves
+            load_segmenter(data, str(seg_path), threads=opts.seg_threads)
+        segment, seg_id = worker, seg_path.name
     cfg = opts.scan_config()
     from server.pipelines.baselines import imitation_factory_for
 
@@ -515,7 +527,6 @@ def run_scan(
             if policy.done:
                 break
             obs = rig.tick()
-        policy.close()
         if rec is not None:
             try:
                 for sample in aligner.flush():
@@ -881,6 +892,7 @@ __all__ = [
     "prepare_segmenter",
     "run_calibration",
     "run_scan",
+    "scan_seg_model",
     "segmenter_process",
     "truth_masks",
 ]

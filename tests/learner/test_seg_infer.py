@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -21,13 +20,7 @@ from learner.seg.infer import (
     save_model,
 )
 
-
-@pytest.fixture(autouse=True)
-def torch_threads() -> Iterator[None]:
-    """`Segmenter.load(threads=...)` sets torch's process-wide thread count: put it back."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_threads")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -3,22 +3,14 @@ pipelined one at a time, and clear errors when the model or the process fails.""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
-import torch
 
 from learner.seg.data import synthetic_frames
 from learner.seg.infer import Segmenter, build_model, save_model
 from learner.seg.worker import SegWorker, SegWorkerError
 
-
-@pytest.fixture(autouse=True)
-def torch_threads() -> Iterator[None]:
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_threads")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +29,9 @@ def frames() -> np.ndarray:
 def test_the_child_gives_the_masks_of_this_process(folder, frames) -> None:
     seg = Segmenter.load(folder, threads=1)
     with SegWorker(folder, threads=1) as worker:
+        assert not worker.ready  # the child is still importing torch
+        worker.wait_ready()
+        assert worker.ready and worker.alive
         for f in frames:
             expected = seg.predict(f)
             assert 0 < expected.sum() < expected.size  # a mask with something in it

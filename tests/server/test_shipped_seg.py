@@ -6,11 +6,9 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import torch
 
 from server.cli import main
 from server.dataroot import DataRoot
@@ -28,13 +26,7 @@ from server.pipelines.shipped_seg import (
 )
 from server.pipelines.train_seg import dataset_frames
 
-
-@pytest.fixture(autouse=True)
-def torch_threads() -> Iterator[None]:
-    """Training and checks set torch's process-wide thread count: put it back."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_threads")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

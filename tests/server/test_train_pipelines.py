@@ -6,12 +6,10 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 
 from server.cli import main
 from server.dataroot import DataRoot
@@ -25,12 +23,7 @@ from server.pipelines.train_seg import TrainSegConfig, train_seg
 TINY = {"arch": "unet", "unet_base": 4, "threads": 1, "batch_size": 8}
 
 
-@pytest.fixture(autouse=True)
-def torch_threads() -> Iterator[None]:
-    """Training sets torch's process-wide thread count: put it back."""
-    before = torch.get_num_threads()
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_threads")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

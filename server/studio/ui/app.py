@@ -19,6 +19,7 @@ import viser
 
 from server.studio.errors import StudioError
 from server.studio.studio import Studio
+from server.studio.ui.scan import SharedPlots
 from server.studio.ui.scene import StudioScene
 from server.studio.ui.stream import FrameMaker, RateGovernor, keeping_up
 
@@ -57,6 +58,7 @@ class StudioUI:
         self.frames_skipped = 0  # frames a browser missed because it had not taken the last
         self.idle_frames = 0  # snapshots passed over while no browser was connected
         self.frames = FrameMaker()
+        self.plots = SharedPlots()  # the scan plots, built once per tick for every browser
         self.governor = RateGovernor(max_hz=UI_RATE_HZ)
         self._trail_drawn = 0
         self.plan_drawn = -1

@@ -54,6 +54,7 @@ class TabContext:
         api_url: base URL of the REST API (for links).
         action: registers an input that only the controlling browser may use.
         live: the Live panel's view.
+        plots: the scan plots' columns shared by every browser (`scan.SharedPlots`).
     """
 
     studio: Studio
@@ -61,6 +62,7 @@ class TabContext:
     api_url: str
     action: Callable[[Any], Any]
     live: LiveView
+    plots: Any
     _unsubscribe: list[Callable[[], None]] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _closed: bool = False

@@ -72,7 +72,7 @@ class ClientPanels:
         self.live_panel.set_width(330)
         gui.main_panel.dock_right()
         self.live = LiveView(self.us_image, self.force_plot)
-        self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live)
+        self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live, ui.plots)
         self.setup = SetupStrip(self.ctx, order=self.control_md.order - 1)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Record", viser.Icon.HAND_FINGER):

@@ -96,9 +96,6 @@ class SharedPlots:
         return self._value
 
 
-SHARED_PLOTS: dict[int, SharedPlots] = {}  # one per studio (by id of its scans manager)
-
-
 class ScanTab:
     """Autonomous scans for one browser."""
 
@@ -250,9 +247,7 @@ class ScanTab:
             self._plot()
 
     def _plot(self) -> None:
-        scans = self.studio.scans
-        shared = SHARED_PLOTS.setdefault(id(scans), SharedPlots())
-        got = shared.get(scans.history)
+        got = self.ctx.plots.get(self.studio.scans.history)
         if got is None or got is self._plotted:
             return
         self.phase_plot.data, self.err_plot.data = got
