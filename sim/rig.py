@@ -186,6 +186,10 @@ class SimRig:
         self._us = (
             _make_ultrasound(self.phantom, int(s_us.generate_state(1)[0])) if ultrasound else None
         )
+        if ultrasound:
+            # the voxel anatomy now (~0.2 s the first time in a process), not inside the first
+            # tick in contact, where it made a 20 Hz loop miss its slot
+            _ = self.phantom.anatomy
         self._dt_servo = 1.0 / servo.servo_rate_hz
         self._substeps = max(1, round(PHYSICS_RATE_HZ / servo.servo_rate_hz))
         self._joint_step_max = SPEED_LIMITS_RAD_S * servo.joint_speed_fraction * self._dt_servo

@@ -148,7 +148,7 @@ def plan_search_path(
     m = max(int(np.ceil(length_m / spacing_m)) + 1, 2)
     s = np.linspace(0.0, 1.0, m)[:, None]
     pixels = (1.0 - s) * start + s * end  # (M, 2)
-    depth = median_filter(np.asarray(frame.depth_m, dtype=float), size=5, mode="nearest")
+    depth = median_filtered_near(np.asarray(frame.depth_m, dtype=float), pixels, size=5, reach=2)
     K = np.asarray(frame.K, dtype=float)
     points = np.empty((m, 3))
     for k, (u, v) in enumerate(pixels):
@@ -179,6 +179,36 @@ def plan_search_path(
     T[:, :3, :3] = R
     T[:, :3, 3] = points
     return SearchPath(pixels=pixels, points_base=points, T_base_probe=T)
+
+
+def median_filtered_near(
+    image: np.ndarray, pixels: np.ndarray, *, size: int, reach: int
+) -> FloatArray:
+    """`median_filter(image, size, mode="nearest")` where it is read, NaN elsewhere.
+
+    The values within `reach` pixels of the (N, 2) (u, v) `pixels` are exactly those of the
+    whole-image filter: the filter runs on a crop that extends `size // 2` pixels further (or to
+    the image's edge, where "nearest" repeats the same pixels either way). A search path covers
+    a few percent of the camera image, so this takes milliseconds instead of ~0.13 s, which
+    kept the 20 Hz loop from its slot.
+    """
+    h, w = image.shape
+    px = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    out = np.full((h, w), np.nan)
+    finite = px[np.all(np.isfinite(px), axis=1)]
+    if not finite.size:
+        return out
+    pad = int(reach) + 1  # +1: depth_at rounds the pixel, floor/ceil bound the rounding
+    u0, v0 = np.floor(finite.min(axis=0)).astype(int) - pad
+    u1, v1 = np.ceil(finite.max(axis=0)).astype(int) + pad + 1
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)  # the region read
+    if u0 >= u1 or v0 >= v1:
+        return out
+    m = size // 2
+    cu0, cv0, cu1, cv1 = max(u0 - m, 0), max(v0 - m, 0), min(u1 + m, w), min(v1 + m, h)
+    filtered = median_filter(image[cv0:cv1, cu0:cu1], size=size, mode="nearest")
+    out[v0:v1, u0:u1] = filtered[v0 - cv0 : v1 - cv0, u0 - cu0 : u1 - cu0]
+    return out
 
 
 def R_from_q(q_wxyz: np.ndarray) -> FloatArray:

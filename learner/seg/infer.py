@@ -212,6 +212,14 @@ class Segmenter:
             return np.zeros(frame.shape, np.float32)
         return self._proba_batch(frame[None])[0]
 
+    def warm_up(self, passes: int = 2) -> None:
+        """Run the network on a grey frame of its input size `passes` times, so that the first
+        real frame does not pay torch's first-call set-up (~0.5 s on this machine's CPU)."""
+        size = int(self.meta.get("input_size", INPUT_SIZE))
+        grey = np.full((1, size, size), 128, np.uint8)
+        for _ in range(max(0, int(passes))):
+            self._proba_batch(grey)
+
     def predict(self, frame: np.ndarray) -> np.ndarray:
         """Binary liver mask, bool (H, W), of a uint8 (H, W) frame."""
         return self.predict_proba(frame) > self.threshold

@@ -7,7 +7,8 @@ and contact code holds it in Python, and a frame took 44 ms instead of 19 ms (th
 slower, not faster). A child process has its own interpreter lock.
 
 `SegWorker(model_dir)` starts `python -m learner.seg.worker MODEL_DIR THREADS`, which loads the
-model with `Segmenter.load` and answers requests on its stdin/stdout, one at a time and in
+model with `Segmenter.load`, runs it on a grey frame (`Segmenter.warm_up`: the first real frame
+is then as fast as the rest) and answers requests on its stdin/stdout, one at a time and in
 order: a request is a 12-byte header (magic, byte count, height, width) and the uint8 frame; an
 answer is the same header and the mask packed one bit per pixel, or an error message. The masks
 are those `Segmenter.predict` gives in the caller's own process (same code, same thread count).
@@ -258,6 +259,7 @@ def _serve(model_dir: str, threads: int, proto_in: BinaryIO, proto_out: BinaryIO
 
     try:
         seg = Segmenter.load(model_dir, threads=threads)
+        seg.warm_up()  # ready means the first frame is as fast as the others
     except Exception as exc:  # told to the parent on its first frame
         send(_ERROR, f"could not load segmentation model {model_dir}: {exc}".encode())
         return 1

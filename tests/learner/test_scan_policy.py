@@ -164,6 +164,31 @@ def test_landmarks_frame_w_and_the_search_path() -> None:
         find_landmarks(rig.rgbd(), T_base_camera())
 
 
+def test_depth_filtered_near_the_path_equals_the_whole_image_filter() -> None:
+    # the search path's heights read the median-filtered depth image only near the path; the
+    # filter runs on a crop there: every value read must be the whole-image filter's, NaNs,
+    # image edges and paths that leave the image included
+    from scipy.ndimage import median_filter
+
+    from learner.scan.calibration import depth_at
+    from learner.scan.s1 import median_filtered_near
+
+    rng = np.random.default_rng(5)
+    for _ in range(150):
+        h, w = (int(v) for v in rng.integers(12, 90, 2))
+        depth = rng.normal(1.0, 0.1, (h, w))
+        depth[rng.random((h, w)) < 0.15] = np.nan
+        a, b = rng.uniform(-4, [w + 4, h + 4]), rng.uniform(-4, [w + 4, h + 4])
+        s = np.linspace(0.0, 1.0, int(rng.integers(1, 30)))[:, None]
+        pixels = (1 - s) * a + s * b
+        full = median_filter(depth, size=5, mode="nearest")
+        near = median_filtered_near(depth, pixels, size=5, reach=2)
+        for u, v in pixels:
+            np.testing.assert_equal(depth_at(near, u, v), depth_at(full, u, v))
+    far = median_filtered_near(depth, np.array([[1e4, 1e4]]), size=5, reach=2)
+    assert np.isnan(far).all()  # nothing near the image: nothing read
+
+
 def test_force_ceiling_is_a_protective_stop(model) -> None:
     def push(rig, policy, report):  # the probe meets something hard halfway along the path
         if report.stage is Stage.S1 and report.waypoint == 40:

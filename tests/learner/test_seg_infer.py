@@ -46,6 +46,9 @@ def test_round_trip_gives_the_same_masks(tmp_path, frame):
     assert (mask != expected).mean() < 1e-3
     assert seg.arch == "uvmunet" and seg.meta["val_metrics"]["dice"] == 0.5
     assert torch.get_num_threads() == 1
+    seg.warm_up()  # the segmentation process does this before it says it is ready
+    np.testing.assert_array_equal(seg.predict(frame), mask)
+    assert not seg.model.training
 
 
 def test_other_frame_sizes_are_resized(tmp_path):

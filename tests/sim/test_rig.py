@@ -189,6 +189,7 @@ def test_ultrasound_is_wired_and_couples_when_pressed():
     r = SimRig("A", seed=0, admittance=AdmittanceConfig(z_reference="target"))
     try:
         assert r.ultrasound_enabled
+        assert r.phantom._anatomy is not None  # loaded with the rig, not in the first contact tick
         lifted = r.observe()
         assert lifted.coupled_fraction == 0.0 and lifted.ultrasound.max() == 0
         r.command_pose(r.phantom.standard_plane_base())
