@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from learner.frames import invert_pose
 from learner.image_state import NOT_VISIBLE, image_state
 from learner.manifold import quat_from_matrix
-from learner.rig import AdmittanceRebase, Rig, RigObservation
+from learner.rig import AdmittanceRebase, RGBDFrame, Rig, RigObservation
 from learner.rotations import angle_between_rad
 from learner.scan.imitation import ImitationFactory, S2Imitation
 from learner.scan.outcome import Outcome, ScanResult, Stage, TickReport
@@ -303,6 +303,7 @@ class ScanPolicy:
         self.tick = 0
         self._stage_tick = 0
         self.landmarks: Landmarks | None = None
+        self.detect_frame: RGBDFrame | None = None  # the RGB-D frame DETECT looked at last
         self.path: SearchPath | None = None
         self.imitation: S2Imitation | None = None
         self.waypoint = -1
@@ -423,6 +424,7 @@ class ScanPolicy:
 
     def _detect(self, obs: RigObservation, force: float) -> TickReport:
         frame = self.rig.rgbd()
+        self.detect_frame = frame
         try:
             self.landmarks = find_landmarks(frame, self.T_base_camera)
         except MarkerNotFound as exc:

@@ -191,12 +191,16 @@ class ScanHooks:
             to end the scan at once (the recording is kept).
         on_policy: called once with the policy before its first step (the studio reads the
             planned S1 path and the enBIP prediction from it, read-only).
+        on_setup_tick: called with each observation of the rig's ticks before the policy's
+            first step (the seeded move to the start pose), so that a live caller paces and
+            publishes them like the others; returning False ends that move where it is.
         segmenter_factory: builds the segmentation function from the rig instead of loading
             a stored model (tests use a stand-in; the commands never pass one).
     """
 
     on_tick: Callable[[ScanObservation, TickReport], None] | None = None
     on_policy: Callable[[ScanPolicy], None] | None = None
+    on_setup_tick: Callable[[ScanObservation], bool] | None = None
     segmenter_factory: Callable[[ScanRig], Segment] | None = None
 
 

@@ -23,6 +23,7 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -180,6 +181,18 @@ def prepare_segmenter(root: DataRoot | str | Path, config: ScanRunConfig) -> Non
         segmenter_process(path, threads=config.seg_threads).wait_ready()
     except SegWorkerError as exc:
         raise ScanSetupError(str(exc)) from None
+
+
+def prepare_step_kernel(root: DataRoot | str | Path, config: ScanRunConfig) -> None:
+    """Load the scan model and run one enBIP step, so that the step's compiled kernel (numba's
+    on-disk cache, ~0.7 s the first time in a process) is loaded before the scan is handed to
+    a real-time loop, where it would stall a tick.
+
+    Raises:
+        NotFound: no such model; whatever loading it raises (the scan reports it the same).
+    """
+    model, _ = load_scan_model(as_root(root).enbip_model(config.model))
+    model.enbip.start(rng=0).step(np.zeros(model.enbip.n_dims))
 
 
 def scan_seg_model(data: DataRoot, seg_model: str | None, enbip_meta: Any) -> Path:
@@ -350,13 +363,22 @@ def _nonfinite(v: Any) -> bool:
 _SCAN_STAGE_NAMES = {Stage.S1: "S1", Stage.S2: "S2", Stage.DONE: "done"}
 
 
-def _move_to_start(rig: ScanRig, rng: np.random.Generator, *, max_ticks: int = 80) -> None:
-    """A seeded start pose near home (runs differ in where the arm starts)."""
+def _move_to_start(
+    rig: ScanRig,
+    rng: np.random.Generator,
+    *,
+    max_ticks: int = 80,
+    on_tick: Callable[[ScanObservation], bool] | None = None,
+) -> None:
+    """A seeded start pose near home (runs differ in where the arm starts). `on_tick(obs)`
+    after every tick (a live caller paces and shows them); False ends the move there."""
     T = rig.observe().T_base_probe.copy()
     T[:3, 3] += rng.uniform(-START_JITTER_M, START_JITTER_M, 3)
     rig.command_pose(T)
     for _ in range(max_ticks):
         obs = rig.tick()
+        if on_tick is not None and not on_tick(obs):
+            break
         if np.linalg.norm(obs.T_base_probe[:3, 3] - T[:3, 3]) < 1e-3:
             break
 
@@ -447,7 +469,7 @@ def run_scan(
     try:
         cal, _ = load_or_calibrate(data, rig, recalibrate=opts.recalibrate, seed=0)
         cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
-        _move_to_start(rig, rng)
+        _move_to_start(rig, rng, on_tick=hooks.on_setup_tick)
         policy = ScanPolicy(
             rig,
             scan_model,
@@ -460,7 +482,6 @@ def run_scan(
         if hooks.on_policy is not None:
             hooks.on_policy(policy)
         if opts.record:
-            frame = rig.rgbd()
             pl = rig.phantom.placement
             rec = Recorder.start(
                 data.path,
@@ -474,7 +495,6 @@ def run_scan(
                 model_ids=(model_dir.name, seg_id),
                 seed=opts.seed,
                 mask_source=MaskSource.TRUTH if seg_id == TRUTH_MASKS else MaskSource.SEGMENTATION,
-                camera=CameraFrame(frame.rgb, frame.depth_m, frame.K, cal.T_base_camera),
                 drop_when_busy=False,
                 durable=False,
             )
@@ -487,6 +507,7 @@ def run_scan(
         t_start = rig.observe().t_s
         wall0 = time.perf_counter()
         landmarks_sent = False
+        camera_sent = None  # the DETECT frame recorded (the one its markers were looked for in)
         failed: Any = None  # a recorder whose writes failed (disk full), and why
         failure = ""
         obs = rig.observe()
@@ -502,6 +523,12 @@ def run_scan(
                 (s2_forces if report.stage is Stage.S2 else s1_forces).append(force)
             if rec is not None:
                 try:
+                    frame = policy.detect_frame
+                    if frame is not None and camera_sent is None:
+                        rec.set_camera(
+                            CameraFrame(frame.rgb, frame.depth_m, frame.K, cal.T_base_camera)
+                        )
+                        camera_sent = frame
                     if not landmarks_sent and policy.landmarks is not None:
                         rec.set_landmarks(policy.landmarks.base, source=LandmarkSource.ARUCO)
                         landmarks_sent = True

@@ -194,6 +194,11 @@ class ScanManager:
             except (NotFound, scan_runner.ScanSetupError) as exc:
                 # the scan reports it as its setup failure, in the same words as `scan`
                 log.info("segmentation not prepared before the scan: %s", exc)
+            if config.method == "enbip":
+                try:  # the step kernel's first load (~0.7 s) here too, not in a loop tick
+                    scan_runner.prepare_step_kernel(self.data_root, config)
+                except Exception as exc:  # a warm-up only: the scan reports a bad model itself
+                    log.info("enBIP step not prepared before the scan: %s", exc)
             scan_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-scan-{secrets.token_hex(2)}"
             record: dict[str, Any] = {
                 "id": scan_id,
@@ -248,6 +253,15 @@ class ScanManager:
                         why = ("emergency_stop", ESTOP_MESSAGE) if self._estop else SHUTDOWN
                         raise scan_runner.ScanInterrupted(*why) from None
 
+                def on_setup_tick(obs: Any) -> bool:
+                    status = status_from_report(obs, None)
+                    status.update(stage="setup", message="moving to the start pose")
+                    try:
+                        hook(obs, status)
+                    except ExclusiveAborted:  # the policy's first tick ends the scan (below)
+                        return False
+                    return True
+
                 def on_policy(policy: Any) -> None:
                     self.policy = policy
 
@@ -255,7 +269,9 @@ class ScanManager:
                     self.data_root,
                     config,
                     rig=rig,
-                    hooks=scan_runner.ScanHooks(on_tick=on_tick, on_policy=on_policy),
+                    hooks=scan_runner.ScanHooks(
+                        on_tick=on_tick, on_policy=on_policy, on_setup_tick=on_setup_tick
+                    ),
                     cancel=self._cancel,
                 )
 

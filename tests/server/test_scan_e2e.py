@@ -70,6 +70,13 @@ def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
     assert session.info.mask_source == MaskSource.TRUTH and report.seg_model == "truth"
     assert session.ticks == report.ticks
     assert np.isfinite(session.scan_phase).sum() >= report.inference_steps - 1
+    # the camera frame recorded is the one DETECT found the markers in (no second render)
+    from mcap.reader import make_reader
+
+    with open(report.session, "rb") as fh:
+        topics = [c.topic for _, c, _ in make_reader(fh).iter_messages()]
+    assert topics.count("/camera/rgb") == 1 and topics.count("/camera/depth") == 1
+    assert session.landmarks_base is not None and session.T_base_camera is not None
 
 
 @pytest.mark.slow
@@ -154,3 +161,26 @@ def test_bench_loop_explains_a_missing_segmentation_model_and_bad_threads(data, 
     assert "segmentation" in err.lower() and "train" in err.lower()
     assert main(["bench", "loop", "--data", str(data), "--seg-threads", "0", "--json"]) == 2
     assert "threads" in capsys.readouterr().err
+
+
+def test_the_move_to_the_start_pose_goes_through_the_setup_hook(data) -> None:
+    # the studio paces and publishes these ticks (they used to run inside one loop slot);
+    # returning False ends the move where it is, and a cancelled scan then stops at once
+    from server.pipelines.scan_config import ScanHooks
+
+    seen: list[float] = []
+
+    def setup_tick(obs) -> bool:
+        seen.append(float(obs.t_s))
+        return len(seen) < 3
+
+    cancel = CancelToken()
+    cancel.cancel()
+    report = run_scan(
+        data,
+        ScanRunConfig(seed=5, seg_model="truth", record=False),
+        hooks=ScanHooks(on_setup_tick=setup_tick),
+        cancel=cancel,
+    )
+    assert len(seen) == 3 and seen[0] < seen[1] < seen[2]  # one call per rig tick, then stop
+    assert report.outcome == "stopped" and not report.success
