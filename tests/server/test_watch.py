@@ -328,3 +328,26 @@ def test_the_foxglove_layout_shows_only_live_topics() -> None:
     walk(layout["configById"])
     assert used and used <= live, used - live
     assert "/ultrasound/image" in used
+
+
+def test_the_ui_rate_drops_while_the_loop_misses_ticks_and_comes_back() -> None:
+    from server.studio.ui.stream import RateGovernor
+
+    gov = RateGovernor(max_hz=20.0, min_hz=2.0, window_s=5.0, tolerated=0.01)
+    t, missed = 0.0, 0
+    assert gov.update(t, missed) == pytest.approx(1 / 20)
+    for _ in range(12):  # 10 late ticks in every 5 s: down to the floor, never below
+        t += 5.0
+        missed += 10
+        gov.update(t, missed)
+    assert gov.rate_hz == 2.0
+    t += 5.0
+    missed += 1  # one late tick in 100 (a scan's DETECT render) is tolerated
+    gov.update(t, missed)
+    assert gov.rate_hz == 3.0
+    for _ in range(30):  # the loop keeps time: back up to the loop's rate, one step at a time
+        t += 5.0
+        gov.update(t, missed)
+    assert gov.rate_hz == 20.0
+    with pytest.raises(ValueError):
+        RateGovernor(min_hz=0.0)

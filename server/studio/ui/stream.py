@@ -108,26 +108,38 @@ class RateGovernor:
     keeps time (additive increase, multiplicative decrease), so watchers never slow the loop:
     they get fewer frames instead.
 
+    The floor is low (2 Hz) because the loop comes first: with 30 watchers on this 2-core
+    machine every frame sent to all of them costs the loop's interpreter lock ~70 ms of Python.
+
     Args:
         max_hz: the rate when the loop keeps time (the loop's own rate).
         min_hz: the lowest rate (watchers still see the scan move).
         window_s: how often the loop's counters are looked at.
         tolerated: share of late ticks in a window that does not lower the rate (the loop
-            misses a few on its own, without any watcher, when the machine is busy).
+            misses one now and then on its own: the camera frame of a scan's DETECT takes
+            ~0.2 s to render).
+        decrease: factor on the rate after a window with more late ticks than tolerated.
+        increase_hz: added to the rate after a window without.
     """
 
     def __init__(
         self,
         *,
         max_hz: float = 20.0,
-        min_hz: float = 10.0,
+        min_hz: float = 2.0,
         window_s: float = 5.0,
-        tolerated: float = 0.02,
+        tolerated: float = 0.01,
+        decrease: float = 0.6,
+        increase_hz: float = 1.0,
     ) -> None:
+        if not 0.0 < min_hz <= max_hz or not 0.0 < decrease < 1.0 or increase_hz <= 0.0:
+            raise ValueError("need 0 < min_hz <= max_hz, 0 < decrease < 1, increase_hz > 0")
         self.max_hz = max_hz
         self.min_hz = min_hz
         self.window_s = window_s
         self.tolerated = tolerated
+        self.decrease = decrease
+        self.increase_hz = increase_hz
         self.rate_hz = max_hz
         self._t0: float | None = None
         self._missed0 = 0
@@ -139,8 +151,8 @@ class RateGovernor:
         elif now_s - self._t0 >= self.window_s:
             late = missed_total - self._missed0
             if late > self.tolerated * self.window_s * self.max_hz:
-                self.rate_hz = max(self.min_hz, self.rate_hz * 0.8)
+                self.rate_hz = max(self.min_hz, self.rate_hz * self.decrease)
             else:
-                self.rate_hz = min(self.max_hz, self.rate_hz + 2.0)
+                self.rate_hz = min(self.max_hz, self.rate_hz + self.increase_hz)
             self._t0, self._missed0 = now_s, missed_total
         return 1.0 / self.rate_hz
