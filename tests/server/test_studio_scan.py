@@ -118,10 +118,23 @@ def test_scene_draws_the_search_path_and_the_predicted_path(running: Any) -> Non
         len(future.members_m), -1, 2, 3
     )
     np.testing.assert_allclose(members[:, :, 0], future.members_m[:, :-1], atol=1e-6)
-    spheres = [v for k, v in sorted(nodes.items()) if k.startswith("enbip_spread_")]
-    assert len(spheres) >= 2 and all(s.visible for s in spheres)
-    np.testing.assert_allclose(spheres[0].position, future.mean_m[0], atol=1e-6)
-    assert float(spheres[0].scale) == pytest.approx(max(float(future.std_m[0]), 1e-4))
+    # the commanded probe paths are drawn piece by piece; joined, they are the whole trail
+    s1 = np.array(
+        [p for st, p in studio.scans.trail if st in ("s1", "settle", "approach", "move_above")]
+    )
+    _wait(lambda: scene._path_drawn.get("s1_path", (0,))[0] >= len(s1) - 1, 5, "the S1 path")
+    chunks = scene._path_nodes["s1_path"]
+    segs = np.concatenate([np.asarray(c.points, dtype=float) for c in chunks])
+    assert len(chunks) >= 1 and len(segs) >= len(s1) - 2
+    np.testing.assert_allclose(segs[1:, 0], segs[:-1, 1])  # one joined line
+    np.testing.assert_allclose(segs[0, 0], s1[0], atol=1e-6)
+    spheres = nodes["enbip_spread"]  # one batched mesh: a sphere of radius σ per point
+    assert spheres.visible and len(spheres.batched_positions) >= 2
+    np.testing.assert_allclose(spheres.batched_positions[0], future.mean_m[0], atol=1e-6)
+    np.testing.assert_allclose(spheres.batched_positions[-1], future.mean_m[-1], atol=1e-6)
+    assert float(spheres.batched_scales[0]) == pytest.approx(
+        max(float(future.std_m[0]), 1e-4), rel=1e-6
+    )
 
 
 def test_an_emergency_stop_keeps_the_scans_recording(running: Any, data: Path) -> None:

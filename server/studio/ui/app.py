@@ -10,6 +10,7 @@ frame skips one, and the rate drops while the loop misses ticks (`stream.RateGov
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -27,6 +28,8 @@ log = logging.getLogger(__name__)
 
 UI_RATE_HZ = 20.0
 PLOT_EVERY = 2  # plots at 10 Hz
+PLAN_PERIOD_S = 0.2  # the scan's plan redrawn at most at 5 Hz (at the full UI rate)
+TRAIL_PERIOD_S = 1.0  # the commanded probe path, once a second while a scan runs
 
 
 class StudioUI:
@@ -61,7 +64,9 @@ class StudioUI:
         self.plots = SharedPlots()  # the scan plots, built once per tick for every browser
         self.governor = RateGovernor(max_hz=UI_RATE_HZ)
         self._trail_drawn = 0
+        self._trail_at = -math.inf
         self.plan_drawn = -1
+        self._plan_at = -math.inf
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         studio.access.on_change(self._control_changed)
@@ -177,24 +182,34 @@ class StudioUI:
 
     def _draw_paths(self, snap: Any) -> None:
         """The scan's plan (S1 search path and waypoints, enBIP's predicted future path and its
-        spread) whenever the sim thread has read a new one (at most 5 Hz), and the commanded
-        probe path: S1 (blue) and S2 (orange), redrawn about once a second while a scan runs.
-        Both stay after the scan ends."""
+        spread) whenever the sim thread has read a new one, and the commanded probe path: S1
+        (blue) and S2 (orange). Both stay after the scan ends.
+
+        Every scene change goes to every browser (~20 messages for a plan), so they follow the
+        UI rate the governor allows: at 20 Hz the plan is redrawn at most 5 times a second and
+        the paths once a second; with the rate at its floor (many watchers), every 2 and 10 s.
+        """
+        now = time.perf_counter()
+        slow = UI_RATE_HZ / max(self.governor.rate_hz, 1e-3)  # 1 while the loop keeps time
         plan = self.studio.scans.plan
-        if plan.version != self.plan_drawn:
+        if plan.version != self.plan_drawn and now - self._plan_at >= PLAN_PERIOD_S * slow:
             self.plan_drawn = plan.version
+            self._plan_at = now
             with self.server.atomic():
                 self.scene.set_plan(plan)
         trail = list(self.studio.scans.trail)
-        if len(trail) == self._trail_drawn or (snap.controller == "scan" and snap.tick % 20):
+        if len(trail) == self._trail_drawn:
+            return
+        if snap.controller == "scan" and now - self._trail_at < TRAIL_PERIOD_S * slow:
             return
         self._trail_drawn = len(trail)
+        self._trail_at = now
         for key, stages, color in (
             ("s1_path", ("s1", "settle", "approach", "move_above"), (40, 120, 255)),
             ("s2_path", ("s2",), (255, 140, 0)),
         ):
             pts = [p for stage, p in trail if stage in stages]
-            self.scene.set_path(key, np.array(pts) if len(pts) >= 2 else None, color=color)
+            self.scene.extend_path(key, np.array(pts) if len(pts) >= 2 else None, color=color)
 
 
 def _mask_of(snap: Any) -> np.ndarray | None:

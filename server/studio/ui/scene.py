@@ -115,7 +115,8 @@ class StudioScene:
             head_length=0.02,
         )
         self._phantom_nodes: list[Any] = []
-        self._path_nodes: dict[str, Any] = {}
+        self._path_nodes: dict[str, list[Any]] = {}  # each path's chunks (`extend_path`)
+        self._path_drawn: dict[str, tuple[int, np.ndarray]] = {}  # points drawn, the first one
         self.plan_nodes: dict[str, Any] = {}  # S1 search path, enBIP prediction (see set_plan)
         self._plan_waypoints: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
@@ -216,37 +217,33 @@ class StudioScene:
             if fan:
                 self.fan_image.image = fan_rgba(np.asarray(obs.ultrasound), mask)
 
-    def set_path(
-        self,
-        key: str,
-        points: np.ndarray | None,
-        *,
-        color: tuple[int, int, int],
-        spread_m: np.ndarray | None = None,
+    def extend_path(
+        self, key: str, points: np.ndarray | None, *, color: tuple[int, int, int]
     ) -> None:
-        """Draw (or clear, with None) a polyline such as the S1 search path or the enBIP
-        prediction; `spread_m` (N,) draws a tube of ±3σ rings as points."""
-        old = self._path_nodes.pop(key, None)
-        if old is not None:
-            old.remove()
-        old = self._path_nodes.pop(key + "_spread", None)
-        if old is not None:
-            old.remove()
-        if points is None or len(points) < 2:
+        """Draw the polyline `key` (the commanded S1 or S2 probe path) through (N, 3) `points`,
+        sending only what is new since the last call: each call adds one node with the new
+        segments. A whole redraw went to every browser once a second, ~4000 points at the end
+        of a scan. Points that do not start where the drawn ones did (a new scan) redraw it;
+        None or fewer than two points clear it."""
+        pts = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=float)
+        chunks = self._path_nodes.setdefault(key, [])
+        drawn, first = self._path_drawn.get(key, (0, None))
+        if len(pts) < max(drawn, 2) or first is None or not np.array_equal(pts[0], first):
+            for node in chunks:
+                node.remove()
+            chunks.clear()
+            drawn = 0
+        if len(pts) < 2:
+            self._path_drawn.pop(key, None)
             return
-        pts = np.asarray(points, dtype=float)
-        segs = np.stack([pts[:-1], pts[1:]], axis=1)
-        self._path_nodes[key] = self.server.scene.add_line_segments(
-            f"/paths/{key}", segs, color, thickness=0.003
-        )
-        if spread_m is not None:
-            self._path_nodes[key + "_spread"] = self.server.scene.add_point_cloud(
-                f"/paths/{key}_spread",
-                pts,
-                color,
-                point_size=float(np.mean(spread_m)) * 2 + 1e-3,
-                point_shape="circle",
+        if len(pts) > drawn:
+            new = pts[max(drawn - 1, 0) :]  # from the last point drawn: the line stays joined
+            chunks.append(
+                self.server.scene.add_line_segments(
+                    f"/paths/{key}/{len(chunks)}", _segments(new), color, thickness=0.003
+                )
             )
+        self._path_drawn[key] = (len(pts), pts[0].copy())
 
     def set_plan(self, plan: Any) -> None:
         """Draw a `server.studio.plan.ScanPlan`: the S1 search path (polyline + waypoint dots)
@@ -279,9 +276,7 @@ class StudioScene:
             )
             self._plan_waypoints = np.array(waypoints, dtype=float)
         future = plan.future
-        keys = ["enbip_mean", "enbip_members"] + [
-            f"enbip_spread_{i}" for i in range(SPREAD_SPHERES)
-        ]
+        keys = ["enbip_mean", "enbip_members", "enbip_spread"]
         if future is None:
             for key in keys:
                 if key in nodes:
@@ -308,22 +303,36 @@ class StudioScene:
         nodes["enbip_mean"].visible = True
         nodes["enbip_members"].visible = True
         at = np.linspace(0, len(future.mean_m) - 1, SPREAD_SPHERES).round().astype(int)
-        for i, k in enumerate(at):
-            key = f"enbip_spread_{i}"
-            if key not in nodes:
-                nodes[key] = scene.add_icosphere(
-                    f"/plan/enbip_spread/{i}",
-                    radius=1.0,
-                    color=PREDICTED_RGB,
-                    subdivisions=2,
-                    opacity=0.18,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
-            node = nodes[key]
-            node.position = np.asarray(future.mean_m[k], dtype=float)
-            node.scale = max(float(future.std_m[k]), 1e-4)
-            node.visible = True
+        centres = np.asarray(future.mean_m, dtype=float)[at]
+        radii = np.maximum(np.asarray(future.std_m, dtype=float)[at], 1e-4)
+        if "enbip_spread" not in nodes:  # one node for every sphere: two messages per update
+            vertices, faces = _unit_icosphere()
+            nodes["enbip_spread"] = scene.add_batched_meshes_simple(
+                "/plan/enbip_spread",
+                vertices,
+                faces,
+                batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (SPREAD_SPHERES, 1)),
+                batched_positions=centres,
+                batched_scales=radii,
+                batched_colors=PREDICTED_RGB,
+                opacity=0.18,
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+        node = nodes["enbip_spread"]
+        node.batched_positions = centres
+        node.batched_scales = radii
+        node.visible = True
+
+
+@functools.cache
+def _unit_icosphere() -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) and faces (F, 3) of a radius-1 icosphere (two subdivisions)."""
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int32)
 
 
 def _segments(points: np.ndarray) -> np.ndarray:
