@@ -30,6 +30,7 @@ UI_RATE_HZ = 20.0
 PLOT_EVERY = 2  # plots at 10 Hz
 PLAN_PERIOD_S = 0.2  # the scan's plan redrawn at most at 5 Hz (at the full UI rate)
 TRAIL_PERIOD_S = 1.0  # the commanded probe path, once a second while a scan runs
+MAX_GAP_S = 0.004  # the most the UI waits between two browsers' updates of one frame
 
 
 class StudioUI:
@@ -168,7 +169,14 @@ class StudioUI:
             self.scene.update(snap.obs, mask=mask)
         self._draw_paths(snap)
         frame = self.frames.make(snap, mask)  # encoded once, the same bytes for every browser
-        for panels in self._all_panels():
+        everyone = self._all_panels()
+        # Spread the browsers over half the frame period rather than serving them in one burst:
+        # each costs ~1.5 ms of Python here and in viser's event loop, and a burst for 30 of
+        # them held the interpreter lock long enough to make the loop's tick late.
+        gap = min(MAX_GAP_S, 0.5 / (self.governor.rate_hz * max(len(everyone), 1)))
+        for k, panels in enumerate(everyone):
+            if k:
+                time.sleep(gap)
             image = keeping_up(panels.client)
             if not image:
                 self.frames_skipped += 1
@@ -177,7 +185,6 @@ class StudioUI:
                     panels.update(snap, frame=frame, plots=plots, image=image)
             except Exception:
                 log.exception("panel update failed")
-            time.sleep(0)  # hand the interpreter lock to the sim thread if it is waiting
         self.frames_sent += 1
 
     def _draw_paths(self, snap: Any) -> None:
