@@ -15,7 +15,7 @@ Layout of the packed arrays (all float64, C order):
 * ``Z (N, 2 + D)``: standard normals: process noise (2) then observation perturbation (D);
 * ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major)]``;
 * ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), ΔXT (N·L), Φ (B),
-  y_pre (D)]``.
+  gain (L), h (D), y_pre (D)]``.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ _FASTMATH = {"reassoc", "contract"}
 def work_size(N: int, D: int, B: int) -> int:
     """Length of the ``work`` buffer of :func:`enkf_step`."""
     L = 2 + D * B
-    return 3 * N * D + D * D + D * L + N * L + B + D
+    return 3 * N * D + D * D + D * L + N * L + B + L + 2 * D
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
@@ -138,6 +138,10 @@ def enkf_step(
     o += N * L
     pb = work[o : o + B]
     o += B
+    gain = work[o : o + L]  # per column of XT: 1 for φ and φ̇, weight_gain for the weights
+    o += L
+    h = work[o : o + D]  # one member's h(x_i), accumulated apart from XT (the loop vectorises)
+    o += D
     ypre = work[o : o + D]
 
     # Eq. (4): constant velocity plus process noise; phase reflected at 0.
@@ -150,13 +154,18 @@ def enkf_step(
     # Eq. (7): HX[i] = Σ_b Φ_b(min(φ_i, 1)) w_i,b.
     for i in range(N):
         gaussian_basis_row(min(XT[i, 0], 1.0), B, kappa, pb)
+        row = XT[i]
         for d in range(D):
-            HX[i, d] = 0.0
+            h[d] = 0.0
         for b in range(B):
             f = pb[b]
+            if f == 0.0:  # flushed (far from φ_i): adds nothing (the weights are finite)
+                continue
             off = 2 + b * D
             for d in range(D):
-                HX[i, d] += f * XT[i, off + d]
+                h[d] += f * row[off + d]
+        for d in range(D):
+            HX[i, d] = h[d]
     # Eq. (11): HA = HX - mean (stored transposed); Eq. (6): innovation Ỹ - HX, sd sqrt(R).
     for d in range(D):
         m = 0.0
@@ -216,18 +225,25 @@ def enkf_step(
     np.dot(HAT, XT, UT)
     np.dot(VT.T, UT, dXT)
     # ... and, in the same pass, Eq. (12): the ensemble mean x̄ (into UT's first row, now free).
+    # Two simple passes (update, then sum) rather than one: each is one loop LLVM vectorises,
+    # 3x faster than the fused loop, and the sums are added in the same order (same bits).
     xbar = UT[0]
+    gain[0] = 1.0
+    gain[1] = 1.0
+    for k in range(2, L):
+        gain[k] = weight_gain
+    for i in range(N):
+        row = XT[i]
+        drow = dXT[i]
+        for k in range(L):
+            row[k] += gain[k] * drow[k]
+        row[0] = abs(row[0])
     for k in range(L):
         xbar[k] = 0.0
     for i in range(N):
-        XT[i, 0] = abs(XT[i, 0] + dXT[i, 0])
-        xbar[0] += XT[i, 0]
-        XT[i, 1] += dXT[i, 1]
-        xbar[1] += XT[i, 1]
-        for k in range(2, L):
-            v = XT[i, k] + weight_gain * dXT[i, k]
-            XT[i, k] = v
-            xbar[k] += v
+        row = XT[i]
+        for k in range(L):
+            xbar[k] += row[k]
     for k in range(L):
         xbar[k] /= N
     ph = xbar[0]
