@@ -31,8 +31,9 @@ class ScanSetupError(Unavailable):
 
 
 class ScanInterrupted(Cancelled):
-    """Raised by `ScanHooks.on_tick` to end the scan at once, without retracting (the studio's
-    emergency stop); `run_scan` keeps the recording, finished with this outcome.
+    """Raised by `ScanHooks.on_tick` (or `on_setup_tick`) to end the scan at once, without
+    retracting (the studio's emergency stop); `run_scan` keeps the recording, finished with this
+    outcome.
 
     Args:
         outcome: the reported outcome, e.g. `emergency_stop`.
@@ -193,14 +194,15 @@ class ScanHooks:
             planned S1 path and the enBIP prediction from it, read-only).
         on_setup_tick: called with each observation of the rig's ticks before the policy's
             first step (the seeded move to the start pose), so that a live caller paces and
-            publishes them like the others; returning False ends that move where it is.
+            publishes them like the others; it may raise `ScanInterrupted` too (the policy then
+            never commands the arm, and nothing is recorded).
         segmenter_factory: builds the segmentation function from the rig instead of loading
             a stored model (tests use a stand-in; the commands never pass one).
     """
 
     on_tick: Callable[[ScanObservation, TickReport], None] | None = None
     on_policy: Callable[[ScanPolicy], None] | None = None
-    on_setup_tick: Callable[[ScanObservation], bool] | None = None
+    on_setup_tick: Callable[[ScanObservation], None] | None = None
     segmenter_factory: Callable[[ScanRig], Segment] | None = None
 
 

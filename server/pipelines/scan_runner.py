@@ -368,17 +368,17 @@ def _move_to_start(
     rng: np.random.Generator,
     *,
     max_ticks: int = 80,
-    on_tick: Callable[[ScanObservation], bool] | None = None,
+    on_tick: Callable[[ScanObservation], None] | None = None,
 ) -> None:
     """A seeded start pose near home (runs differ in where the arm starts). `on_tick(obs)`
-    after every tick (a live caller paces and shows them); False ends the move there."""
+    after every tick (a live caller paces and shows them; it may raise `ScanInterrupted`)."""
     T = rig.observe().T_base_probe.copy()
     T[:3, 3] += rng.uniform(-START_JITTER_M, START_JITTER_M, 3)
     rig.command_pose(T)
     for _ in range(max_ticks):
         obs = rig.tick()
-        if on_tick is not None and not on_tick(obs):
-            break
+        if on_tick is not None:
+            on_tick(obs)
         if np.linalg.norm(obs.T_base_probe[:3, 3] - T[:3, 3]) < 1e-3:
             break
 
@@ -469,7 +469,11 @@ def run_scan(
     try:
         cal, _ = load_or_calibrate(data, rig, recalibrate=opts.recalibrate, seed=0)
         cal_mm, cal_deg = pose_error(cal.T_base_camera, rig.T_base_camera_truth)
-        _move_to_start(rig, rng, on_tick=hooks.on_setup_tick)
+        interrupted: ScanInterrupted | None = None
+        try:
+            _move_to_start(rig, rng, on_tick=hooks.on_setup_tick)
+        except ScanInterrupted as stop:  # e.g. the emergency stop: the policy never commands
+            interrupted = stop
         policy = ScanPolicy(
             rig,
             scan_model,
@@ -481,7 +485,7 @@ def run_scan(
         )
         if hooks.on_policy is not None:
             hooks.on_policy(policy)
-        if opts.record:
+        if opts.record and interrupted is None:
             pl = rig.phantom.placement
             rec = Recorder.start(
                 data.path,
@@ -511,9 +515,8 @@ def run_scan(
         failed: Any = None  # a recorder whose writes failed (disk full), and why
         failure = ""
         obs = rig.observe()
-        interrupted: ScanInterrupted | None = None
         aligner = _MaskAligner()
-        while True:
+        while interrupted is None:
             if cancel is not None and cancel.cancelled and not policy.done:
                 policy.request_stop()
             report = policy.step(obs)

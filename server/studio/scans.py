@@ -253,14 +253,14 @@ class ScanManager:
                         why = ("emergency_stop", ESTOP_MESSAGE) if self._estop else SHUTDOWN
                         raise scan_runner.ScanInterrupted(*why) from None
 
-                def on_setup_tick(obs: Any) -> bool:
+                def on_setup_tick(obs: Any) -> None:
                     status = status_from_report(obs, None)
                     status.update(stage="setup", message="moving to the start pose")
                     try:
                         hook(obs, status)
-                    except ExclusiveAborted:  # the policy's first tick ends the scan (below)
-                        return False
-                    return True
+                    except ExclusiveAborted:  # ends before the policy commands anything
+                        why = ("emergency_stop", ESTOP_MESSAGE) if self._estop else SHUTDOWN
+                        raise scan_runner.ScanInterrupted(*why) from None
 
                 def on_policy(policy: Any) -> None:
                     self.policy = policy

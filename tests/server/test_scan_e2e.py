@@ -164,23 +164,32 @@ def test_bench_loop_explains_a_missing_segmentation_model_and_bad_threads(data, 
 
 
 def test_the_move_to_the_start_pose_goes_through_the_setup_hook(data) -> None:
-    # the studio paces and publishes these ticks (they used to run inside one loop slot);
-    # returning False ends the move where it is, and a cancelled scan then stops at once
-    from server.pipelines.scan_config import ScanHooks
+    # the studio paces and publishes these ticks (they used to run inside one loop slot) and
+    # serves its emergency stop between them: an interruption there ends the scan before the
+    # policy commands anything, and nothing is recorded
+    from server.pipelines.scan_config import ScanHooks, ScanInterrupted
 
     seen: list[float] = []
+    rig = SimRig("A", seed=5)
 
-    def setup_tick(obs) -> bool:
+    def setup_tick(obs) -> None:
         seen.append(float(obs.t_s))
-        return len(seen) < 3
+        if len(seen) == 3:
+            raise ScanInterrupted("emergency_stop", "stopped during the set-up")
 
-    cancel = CancelToken()
-    cancel.cancel()
-    report = run_scan(
-        data,
-        ScanRunConfig(seed=5, seg_model="truth", record=False),
-        hooks=ScanHooks(on_setup_tick=setup_tick),
-        cancel=cancel,
-    )
-    assert len(seen) == 3 and seen[0] < seen[1] < seen[2]  # one call per rig tick, then stop
-    assert report.outcome == "stopped" and not report.success
+    try:
+        report = run_scan(
+            data,
+            ScanRunConfig(seed=5, seg_model="truth"),
+            rig=rig,
+            hooks=ScanHooks(on_setup_tick=setup_tick),
+        )
+        assert len(seen) == 3 and seen[0] < seen[1] < seen[2]  # one call per rig tick
+        assert report.outcome == "emergency_stop" and not report.success
+        assert report.ticks == 0 and report.session == ""  # the policy never stepped
+        held = rig.observe().T_base_probe
+        for _ in range(10):  # no target of the policy's: the arm goes on to the start pose only
+            obs = rig.tick()
+        assert np.linalg.norm(obs.T_base_probe[:3, 3] - held[:3, 3]) < 0.01
+    finally:
+        rig.close()
