@@ -208,7 +208,7 @@ def scripted_demo(
     hold = rng.uniform(0.8, 1.5)
     n_seg = len(vias) - 1
     pauses = rng.uniform(0.0, 0.6, n_seg - 1)
-    weights = rng.uniform(0.7, 1.3, n_seg) * np.array([1.3, 1.2, 0.8, 0.6])
+    weights = rng.uniform(0.7, 1.3, n_seg) * np.array(SEGMENT_WEIGHTS)
     move = total - hold - pauses.sum()
     durations = move * weights / weights.sum()
     durations = _respect_speed_limits(phantom, vias, durations)
@@ -247,6 +247,43 @@ def scripted_demo(
     poses[-1] = T_goal
     ends = tuple(float(starts[i] + durations[i]) for i in range(n_seg))
     return ScriptedDemo(t, poses, seed, float(rate_hz), k0, path, T_goal, ends)
+
+
+@dataclass(frozen=True)
+class ScriptedTiming:
+    """The timing draws of one `scripted_demo` (s), before its speed limits stretch a segment.
+
+    Attributes:
+        total: drawn duration, U(10.5, 17.5).
+        hold: the final hold, U(0.8, 1.5).
+        pauses: (3,) the pauses between the segments, U(0, 0.6) each.
+        weights: (4,) each segment's share of the motion time, U(0.7, 1.3) × (1.3, 1.2, 0.8, 0.6).
+        durations: (4,) the segments' durations, ``(total - hold - Σ pauses) · w / Σ w``.
+    """
+
+    total: float
+    hold: float
+    pauses: np.ndarray
+    weights: np.ndarray
+    durations: np.ndarray
+
+
+SEGMENT_WEIGHTS = (1.3, 1.2, 0.8, 0.6)  # scripted_demo's segment shares (before the draws)
+
+
+def scripted_timing(seed: int) -> ScriptedTiming:
+    """What `scripted_demo(..., seed=seed)` draws for its timing, without building the demo
+    (the phase-estimation bound of `liverscan bench enbip --accuracy --loo` uses it). It makes
+    the same draws in the same order: keep the two in step (a test compares them)."""
+    rng = np.random.default_rng(seed)
+    for size in (1, 1, 3, 2, 1, 3, 2, 3):  # the via poses' draws, as scripted_demo makes them
+        rng.uniform(0.0, 1.0, size)
+    total = float(rng.uniform(10.5, 17.5))
+    hold = float(rng.uniform(0.8, 1.5))
+    pauses = rng.uniform(0.0, 0.6, 3)
+    weights = rng.uniform(0.7, 1.3, 4) * np.array(SEGMENT_WEIGHTS)
+    move = total - hold - pauses.sum()
+    return ScriptedTiming(total, hold, pauses, weights, move * weights / weights.sum())
 
 
 def _goal_xy(phantom: Phantom) -> np.ndarray:

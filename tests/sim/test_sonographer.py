@@ -14,6 +14,7 @@ from sim.sonographer import (
     ScriptedDemo,
     reference_orientation_base,
     scripted_demo,
+    scripted_timing,
 )
 from sim.ultrasound import UltrasoundSim
 
@@ -111,3 +112,15 @@ def test_placement_b_gives_the_same_demo_in_the_phantom_frame(
 def test_bad_rate_raises(phantom: Phantom) -> None:
     with pytest.raises(SimError, match="rate_hz"):
         scripted_demo(phantom, seed=0, rate_hz=0.0)
+
+
+def test_scripted_timing_is_the_demo_s_own(demos: list[ScriptedDemo]) -> None:
+    # the phase bound of `bench enbip --accuracy --loo` reads the timing without building the
+    # demo: it must be the demo's (same draws, same order)
+    for d in demos:
+        timing = scripted_timing(d.seed)
+        ends = np.asarray(d.segment_end_s)
+        starts = np.r_[0.0, ends[:-1] + timing.pauses]
+        np.testing.assert_allclose(ends - starts, timing.durations, atol=1e-9)
+        assert d.duration_s == pytest.approx(ends[-1] + timing.hold, abs=0.5 / d.rate_hz)
+        assert abs(timing.durations.sum() + timing.pauses.sum() + timing.hold - timing.total) < 1e-9

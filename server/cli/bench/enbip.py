@@ -60,7 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--loo",
         action="store_true",
-        help="--accuracy: also leave-one-out on the good demo sessions of --data",
+        help=(
+            "--accuracy: also leave-one-out on the good demo sessions of --data, with the floor "
+            "under it (loo_oracle_*: an oracle that knows each segment's duration as it begins)"
+        ),
     )
     parser.add_argument(
         "--loo-noise-scale",
@@ -129,9 +132,9 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
         result.update(acc.as_dict(f"synthetic_{name}_"))
         result[f"synthetic_{name}_s"] = time.perf_counter() - t0
     if args.loo:
-        demos = _recorded_demos(Path(args.data))
+        demos, paths = _recorded_demos(Path(args.data))
         if args.loo_demos:
-            demos = demos[: args.loo_demos]
+            demos, paths = demos[: args.loo_demos], paths[: args.loo_demos]
         scale = args.loo_noise_scale
         if scale is None:
             # R_obs from the fit residuals of smooth demos is far below the demo-to-demo
@@ -148,11 +151,34 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
                 start_options={**start, "noise_scale": scale},
             )
             result.update(acc.as_dict(f"loo_{name}_"))
+        result.update(_loo_bound(paths))
     return result
 
 
-def _recorded_demos(data_root: Path) -> list[np.ndarray]:
-    """The good demo sessions' system states ``(T_i, 12)`` with their recorded image states."""
+def _loo_bound(paths: list[Path]) -> dict[str, Any]:
+    """The floor under the leave-one-out phase error (`phase_bound`): an oracle that knows each
+    segment's and pause's duration as it begins, on the scripted demos among `paths`."""
+    from server.cli.bench.phase_bound import oracle_phase_bound
+    from server.pipelines.demos import PERSON_LIKE_OPERATOR
+    from server.sessions import SessionSource, read_info
+
+    seeds = []
+    for p in paths:
+        info = read_info(p)
+        scripted = str(info.source) == str(SessionSource.SCRIPTED)
+        if scripted and info.operator != PERSON_LIKE_OPERATOR and info.seed is not None:
+            seeds.append(int(info.seed))
+    bound = oracle_phase_bound(seeds)
+    return {
+        "loo_oracle_demos": bound.demos,
+        "loo_oracle_phase_mae": bound.mae,
+        "loo_oracle_phase_mae_by_decile": list(bound.mae_by_decile),
+    }
+
+
+def _recorded_demos(data_root: Path) -> tuple[list[np.ndarray], list[Path]]:
+    """The good demo sessions' system states ``(T_i, 12)`` with their recorded image states,
+    and the sessions' paths."""
     from server.dataroot import DataRoot
     from server.errors import InvalidArgument
     from server.pipelines.demos import demo_set
@@ -165,7 +191,7 @@ def _recorded_demos(data_root: Path) -> list[np.ndarray]:
             f"{len(paths)}; run `liverscan demos generate --data {data_root}`"
         )
     ds = demo_set(paths, segmenter=None)
-    return [np.asarray(s, dtype=float) for s in ds.states]
+    return [np.asarray(s, dtype=float) for s in ds.states], list(paths)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
