@@ -78,7 +78,7 @@ class SkinShape:
 
     def midline_height(self, x: np.ndarray) -> np.ndarray:
         """H(x): skin height at the midline (unit frame, m)."""
-        u = np.clip(np.asarray(x, dtype=float) / 0.25, 0.0, 1.0)
+        u = np.minimum(np.maximum(np.asarray(x, dtype=float) / 0.25, 0.0), 1.0)  # clip, cheaper
         return self.height_navel_m + (self.height_chest_m - self.height_navel_m) * u * u * (
             3 - 2 * u
         )
@@ -86,7 +86,7 @@ class SkinShape:
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Skin height z above (x, y) (unit frame, m); 0 outside the body."""
         x = np.asarray(x, dtype=float)
-        r = np.clip(np.abs(np.asarray(y, dtype=float)) / self.half_width_m, 0.0, 1.0)
+        r = np.minimum(np.abs(np.asarray(y, dtype=float)) / self.half_width_m, 1.0)  # >= 0
         profile = (1.0 - r**self.exponent) ** (1.0 / self.exponent)
         inside = (x >= self.x_min_m) & (x <= self.x_max_m)
         return np.where(inside, self.midline_height(x) * profile, 0.0)

@@ -110,14 +110,16 @@ class SkinContact:
         touching = depth > 0.0
         k, c = cfg.stiffness_n_per_m / n_pts, cfg.damping_ns_per_m / n_pts
         f_n = np.where(touching, np.maximum(k * depth + c * depth_rate, 0.0), 0.0)
-        v_t = vel - np.sum(vel * normal, axis=1, keepdims=True) * normal
-        speed = np.linalg.norm(v_t, axis=1, keepdims=True)
+        # np.sum and np.linalg.norm by their own arithmetic (add.reduce, sqrt of the sum of
+        # squares) without their wrappers: this runs at every physics substep (250 Hz)
+        v_t = vel - np.add.reduce(vel * normal, axis=1, keepdims=True) * normal
+        speed = np.sqrt(np.add.reduce(v_t * v_t, axis=1, keepdims=True))
         t_dir = np.divide(v_t, speed, out=np.zeros_like(v_t), where=speed > 1e-9)
         slip = np.tanh(speed / cfg.slip_speed_m_s)
         f_pts = f_n[:, None] * normal - cfg.friction_coeff * (f_n[:, None] * slip) * t_dir
-        force = f_pts.sum(axis=0)
-        torque = cross3(pts - p, f_pts).sum(axis=0)
-        total = f_n.sum()
+        force = np.add.reduce(f_pts, axis=0)
+        torque = np.add.reduce(cross3(pts - p, f_pts), axis=0)
+        total = np.add.reduce(f_n)
         centre = (f_n @ pts) / total if total > 0 else p.copy()
         wrench = -np.concatenate([R.T @ force, R.T @ torque])
         return ContactState(

@@ -52,6 +52,7 @@ WORKING_FORCE_N = 14.0  # F_d of the paper (Sec. 3.4): the force the plane is de
 # depth at 14 N on the standard plane, rounded (tests/sim/test_phantom.py keeps them together).
 # Poses that must be where the admittance holds the probe use `Phantom.pressed_pose_base`.
 CONTACT_INDENTATION_M = 0.0112
+SKIN_NORMAL_STEP_M = 1e-4  # central-difference step of the skin normal (phantom frame, m)
 
 
 @dataclass(frozen=True)
@@ -311,11 +312,37 @@ class Phantom:
 
     def skin_normal_phantom(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(..., 3) outward unit normal of the skin (phantom frame), by central differences."""
-        h = 1e-4
-        dzdx = (self.skin_height_phantom(x + h, y) - self.skin_height_phantom(x - h, y)) / (2 * h)
-        dzdy = (self.skin_height_phantom(x, y + h) - self.skin_height_phantom(x, y - h)) / (2 * h)
-        n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
-        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+        return self._skin_height_normal_phantom(x, y)[1]
+
+    def _skin_height_normal_phantom(
+        self, x: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Skin height and outward unit normal (phantom frame) above (x, y).
+
+        The height and the four central-difference samples of the normal are one call on the
+        stacked points (the contact model asks for them at every physics substep, where
+        numpy's per-call cost, not the arithmetic, is the price); each value is computed
+        element by element exactly as five separate calls would.
+        """
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        h = SKIN_NORMAL_STEP_M
+        xs = np.empty((5, *x.shape))
+        ys = np.empty((5, *y.shape))
+        xs[0], xs[3], xs[4] = x, x, x
+        np.add(x, h, out=xs[1])
+        np.subtract(x, h, out=xs[2])
+        ys[0], ys[1], ys[2] = y, y, y
+        np.add(y, h, out=ys[3])
+        np.subtract(y, h, out=ys[4])
+        z = self.skin_height_phantom(xs, ys)
+        n = np.empty((*z.shape[1:], 3))
+        np.divide(z[1] - z[2], 2 * h, out=n[..., 0])  # dz/dx
+        np.divide(z[3] - z[4], 2 * h, out=n[..., 1])  # dz/dy
+        np.negative(n[..., :2], out=n[..., :2])
+        n[..., 2] = 1.0
+        n /= np.sqrt(np.add.reduce(n * n, axis=-1, keepdims=True))
+        return z[0], n
 
     # ---- skin in the base frame ----------------------------------------------------------
     def skin_surface_base(self, xy_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -330,8 +357,7 @@ class Phantom:
         xy = np.asarray(xy_base, dtype=float)
         R, t = self.T_phantom_base[:3, :3], self.T_phantom_base[:3, 3]
         xy_ph = xy @ R[:2, :2].T + t[:2]
-        z_ph = self.skin_height_phantom(xy_ph[..., 0], xy_ph[..., 1])
-        n_ph = self.skin_normal_phantom(xy_ph[..., 0], xy_ph[..., 1])
+        z_ph, n_ph = self._skin_height_normal_phantom(xy_ph[..., 0], xy_ph[..., 1])
         return z_ph + self.T_base_phantom[2, 3], n_ph @ self.T_base_phantom[:3, :3].T
 
     def skin_point_base(self, x_ph: float, y_ph: float) -> np.ndarray:
