@@ -324,8 +324,7 @@ class Phantom:
         numpy's per-call cost, not the arithmetic, is the price); each value is computed
         element by element exactly as five separate calls would.
         """
-        x = np.asarray(x, dtype=float)
-        y = np.asarray(y, dtype=float)
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         h = SKIN_NORMAL_STEP_M
         xs = np.empty((5, *x.shape))
         ys = np.empty((5, *y.shape))

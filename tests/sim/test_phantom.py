@@ -231,3 +231,34 @@ def test_anatomy_builds_without_a_cache_and_reads_it_back(
         assert np.mean(built.sample(pts)[0] == fine.sample(pts)[0]) > 0.8
     finally:
         clear_anatomy_cache()
+
+
+def test_the_skin_query_in_one_call_gives_the_values_of_separate_calls() -> None:
+    """`skin_surface_base` stacks the height and the normal's four samples into one call; the
+    values must be those of the five calls it replaces, sign bits included."""
+    from sim.phantom import SKIN_NORMAL_STEP_M
+
+    rng = np.random.default_rng(5)
+    for placement, scale in (("A", 1.0), ("B", 0.8), ("-0.08,0.27,8", 1.2)):
+        ph = Phantom(placement, scale=scale)
+        xy = rng.uniform(-0.3, 0.3, size=(400, 2))  # on and off the body
+        x, y, h = xy[:, 0], xy[:, 1], SKIN_NORMAL_STEP_M
+        dzdx = (ph.skin_height_phantom(x + h, y) - ph.skin_height_phantom(x - h, y)) / (2 * h)
+        dzdy = (ph.skin_height_phantom(x, y + h) - ph.skin_height_phantom(x, y - h)) / (2 * h)
+        n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
+        n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+        got = ph.skin_normal_phantom(x, y)
+        assert np.array_equal(got, n) and np.array_equal(np.signbit(got), np.signbit(n))
+        xy_base = (xy - ph.T_phantom_base[:2, 3]) @ ph.T_phantom_base[:2, :2]
+        z_b, n_b = ph.skin_surface_base(xy_base)
+        xy_ph = xy_base @ ph.T_phantom_base[:2, :2].T + ph.T_phantom_base[:2, 3]
+        z_ref = ph.skin_height_phantom(xy_ph[:, 0], xy_ph[:, 1]) + ph.T_base_phantom[2, 3]
+        assert np.array_equal(z_b, z_ref)
+        assert np.array_equal(
+            n_b, ph.skin_normal_phantom(xy_ph[:, 0], xy_ph[:, 1]) @ ph.T_base_phantom[:3, :3].T
+        )
+    # a scalar x against an array of y broadcasts as the separate calls did
+    ys = np.linspace(-0.1, 0.1, 7)
+    assert np.array_equal(
+        ph.skin_normal_phantom(np.float64(0.02), ys), ph.skin_normal_phantom(np.full(7, 0.02), ys)
+    )
