@@ -326,22 +326,13 @@ class Phantom:
         """
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         h = SKIN_NORMAL_STEP_M
-        xs = np.empty((5, *x.shape))
-        ys = np.empty((5, *y.shape))
-        xs[0], xs[3], xs[4] = x, x, x
-        np.add(x, h, out=xs[1])
-        np.subtract(x, h, out=xs[2])
-        ys[0], ys[1], ys[2] = y, y, y
-        np.add(y, h, out=ys[3])
-        np.subtract(y, h, out=ys[4])
-        z = self.skin_height_phantom(xs, ys)
-        n = np.empty((*z.shape[1:], 3))
-        np.divide(z[1] - z[2], 2 * h, out=n[..., 0])  # dz/dx
-        np.divide(z[3] - z[4], 2 * h, out=n[..., 1])  # dz/dy
-        np.negative(n[..., :2], out=n[..., :2])
-        n[..., 2] = 1.0
-        n /= np.sqrt(np.add.reduce(n * n, axis=-1, keepdims=True))
-        return z[0], n
+        z = self.skin_height_phantom(
+            np.stack([x, x + h, x - h, x, x]), np.stack([y, y, y, y + h, y - h])
+        )
+        n = np.stack(
+            [-(z[1] - z[2]) / (2 * h), -(z[3] - z[4]) / (2 * h), np.ones_like(z[0])], axis=-1
+        )
+        return z[0], n / np.sqrt(np.add.reduce(n * n, axis=-1, keepdims=True))  # np.linalg.norm
 
     # ---- skin in the base frame ----------------------------------------------------------
     def skin_surface_base(self, xy_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
