@@ -238,7 +238,7 @@ def test_a_browser_subscriptions_end_when_it_leaves(studio: Studio) -> None:
 
     client = _FakeClient()
     base = studio.events.subscriber_count()
-    ctx = TabContext(studio, client, "", lambda h: h, LiveView(None, None), None)  # type: ignore[arg-type]
+    ctx = TabContext(studio, client, "", lambda h: h, LiveView(None, None))  # type: ignore[arg-type]
     seen: list[Event] = []
     ctx.subscribe(StudioEvent.SESSIONS_CHANGED, seen.append)
     ctx.subscribe(StudioEvent.MODELS_CHANGED, lambda e: (_ for _ in ()).throw(Conflict("busy")))

@@ -342,12 +342,21 @@ def test_the_ui_rate_drops_while_the_loop_misses_ticks_and_comes_back() -> None:
         gov.update(t, missed)
     assert gov.rate_hz == 2.0
     t += 5.0
-    missed += 1  # one late tick in 100 (a scan's DETECT render) is tolerated
+    missed += 1  # one late tick in 100 (a scan's DETECT render) is tolerated: one step up
     gov.update(t, missed)
     assert gov.rate_hz == 3.0
-    for _ in range(30):  # the loop keeps time: back up to the loop's rate, one step at a time
+    rates = []
+    for _ in range(10):  # the loop keeps time: back up to the loop's rate, ×1.25 a window
         t += 5.0
         gov.update(t, missed)
-    assert gov.rate_hz == 20.0
+        rates.append(gov.rate_hz)
+    assert rates[:3] == pytest.approx([4.0, 5.0, 6.25])  # at least 1 Hz, then ×1.25
+    assert rates[-1] == 20.0 and rates.index(20.0) == 8  # 45 s from 3 Hz, never above
+    t += 5.0
+    missed += 30  # many late ticks: down by ×0.6
+    gov.update(t, missed)
+    assert gov.rate_hz == pytest.approx(12.0)
     with pytest.raises(ValueError):
         RateGovernor(min_hz=0.0)
+    with pytest.raises(ValueError):
+        RateGovernor(boost=0.9)

@@ -343,11 +343,11 @@ def _measure_headless(
         assert watchers.stdin is not None
         watchers.stdin.write("go\n")
         watchers.stdin.flush()
-    ui0 = (running.ui.frames_sent, getattr(running.ui, "frames_skipped", 0))
+    ui0 = (running.ui.frames_sent, running.ui.frames.new_images)
     window = _window(studio, drive, seconds, f"{n} headless watchers")
     elapsed = window["elapsed"]
     ui_frames = running.ui.frames_sent - ui0[0]
-    ui_skips = getattr(running.ui, "frames_skipped", 0) - ui0[1]
+    ui_new = running.ui.frames.new_images - ui0[1]
     result: dict[str, Any] = {"ultrasound_fps_per_client": [], "kB_per_s_per_client": []}
     if watchers is not None:
         assert watchers.stdout is not None
@@ -362,8 +362,10 @@ def _measure_headless(
         "foxglove_ultrasound_fps_min": round(min(fox_fps), 2) if fox_fps else None,
         "fps": list(result["ultrasound_fps_per_client"]),
         "ui_frames_per_s": round(ui_frames / elapsed, 2),
+        # of those, frames whose image changed: the most a watcher can count (viser does not
+        # send an image equal to the one before, e.g. the dark fan while the probe is lifted)
+        "ui_new_images_per_s": round(ui_new / elapsed, 2),
         "ui_rate_hz_at_end": _ui_rate(running.ui),
-        "ui_images_skipped_per_client_per_s": round(ui_skips / elapsed / max(n, 1), 2),
         "watchers_ready": ready if watchers is not None else 0,
         "kB_per_s_per_client_median": round(float(np.median(kbps)), 1) if kbps else 0.0,
         "watcher_errors": result.get("errors", []),

@@ -1,10 +1,12 @@
 """The viser studio: a shared scene, per-browser panels, and the UI thread that draws the loop.
 
 Each browser gets its own panels (so watchers can be read-only while one browser holds
-control); the 3D scene is shared. A UI thread reads the newest tick snapshot and pushes it to
-the scene and to every browser at up to 20 Hz; the sim thread never waits for a browser. Each
-frame is encoded once for every browser (`stream.py`), a browser that has not taken the last
-frame skips one, and the rate drops while the loop misses ticks (`stream.RateGovernor`).
+control); the 3D scene and the Live panel (ultrasound, force, status line) are shared. A UI
+thread reads the newest tick snapshot and pushes it to the scene, the Live panel and every
+browser's panels at up to 20 Hz; the sim thread never waits for a browser. Each frame is
+encoded once and goes out as one message for every browser (`stream.py`); viser keeps only
+the newest image for a connection that has not taken the last one, so a browser that falls
+behind skips frames, and the rate drops while the loop misses ticks (`stream.RateGovernor`).
 """
 
 from __future__ import annotations
@@ -20,9 +22,11 @@ import viser
 
 from server.studio.errors import StudioError
 from server.studio.studio import Studio
-from server.studio.ui.scan import SharedPlots
+from server.studio.ui.context import LiveView
+from server.studio.ui.fanout import share_broadcast_windows
+from server.studio.ui.scan import ScanLive
 from server.studio.ui.scene import StudioScene
-from server.studio.ui.stream import FrameMaker, RateGovernor, keeping_up
+from server.studio.ui.stream import FrameMaker, RateGovernor
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +35,7 @@ PLOT_EVERY = 2  # plots at 10 Hz
 PLAN_PERIOD_S = 0.2  # the scan's plan redrawn at most at 5 Hz (at the full UI rate)
 TRAIL_PERIOD_S = 1.0  # the commanded probe path, once a second while a scan runs
 MAX_GAP_S = 0.004  # the most the UI waits between two browsers' updates of one frame
+US_LABEL = "Ultrasound (green: liver mask)"  # the live image (watchers find it by this label)
 
 
 class StudioUI:
@@ -48,21 +53,49 @@ class StudioUI:
     ) -> None:
         self.studio = studio
         self.api_url = api_url.rstrip("/")
+        share_broadcast_windows()  # each shared window encoded once for every browser
         self.server = viser.ViserServer(
             host=host, port=port, label="LiverScan Studio", verbose=False
         )
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.scene = StudioScene(self.server)
+        # The Live panel, one for every browser: each frame goes out as one message that viser
+        # fans out, instead of one per browser (each browser's replay view is added to it)
+        gui = self.server.gui
+        self.live_panel = gui.add_panel()
+        self.live_tab = self.live_panel.add_tab("Live", viser.Icon.WAVE_SINE)
+        # browsers connect on viser's worker threads, and a tab is a context one thread at a time
+        self.live_tab_lock = threading.Lock()
+        with self.live_tab:
+            self.live_md = gui.add_markdown("")
+            self.live = LiveView(
+                gui.add_image(
+                    np.zeros((256, 256, 3), np.uint8),
+                    label=US_LABEL,
+                    format="jpeg",
+                    jpeg_quality=80,
+                ),
+                gui.add_uplot(
+                    (np.zeros(2), np.zeros(2)),
+                    ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#d9480f", "width": 2}),
+                    title="Contact force",
+                    aspect=1.6,
+                    scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
+                ),
+            )
+            self.scan_live = ScanLive(studio, gui)  # the scan's stage and plots
+        self.live_panel.dock_left()
+        self.live_panel.set_width(330)
+        gui.main_panel.dock_right()
+        self._live_shown = ""
         self.panels: dict[int, Any] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._generation = -1
         self.frames_sent = 0
-        self.frames_skipped = 0  # frames a browser missed because it had not taken the last
         self.idle_frames = 0  # snapshots passed over while no browser was connected
         self.frames = FrameMaker()
-        self.plots = SharedPlots()  # the scan plots, built once per tick for every browser
         self.governor = RateGovernor(max_hz=UI_RATE_HZ)
         self._trail_drawn = 0
         self._trail_at = -math.inf
@@ -165,24 +198,31 @@ class StudioUI:
             self._generation = snap.rig_generation
             self.studio.loop.call(self.scene.set_phantom)
         mask = _mask_of(snap)
-        if plots:  # the shared scene at 10 Hz: every scene change costs each browser a render
-            self.scene.update(snap.obs, mask=mask)
-        self._draw_paths(snap)
-        frame = self.frames.make(snap, mask)  # encoded once, the same bytes for every browser
+        frame = self.frames.make(snap, mask)  # encoded once, one message for every browser
+        text = live_text(self.studio, snap)
+        # every shared change of the frame in one window: each browser's connection wakes once
+        # and takes bytes encoded once for all of them (`fanout.py`)
+        with self.server.atomic():
+            if plots:  # the shared scene at 10 Hz: every scene change costs each browser a render
+                self.scene.update(snap.obs, mask=mask)
+            self._draw_paths(snap)
+            self.live.show_jpeg(frame.us_jpeg)
+            if plots and frame.force_t_s.size >= 2:
+                self.live.show_force(frame.force_t_s, frame.force_n)
+            if text != self._live_shown:
+                self.live_md.content = text
+                self._live_shown = text
+            self.scan_live.update(plots=plots)
         everyone = self._all_panels()
-        # Spread the browsers over half the frame period rather than serving them in one burst:
-        # each costs ~1.5 ms of Python here and in viser's event loop, and a burst for 30 of
-        # them held the interpreter lock long enough to make the loop's tick late.
+        # Spread the browsers' own panels over half the frame period rather than serving them
+        # in one burst: a burst for 30 of them held the interpreter lock long enough to make
+        # the loop's tick late.
         gap = min(MAX_GAP_S, 0.5 / (self.governor.rate_hz * max(len(everyone), 1)))
         for k, panels in enumerate(everyone):
             if k:
                 time.sleep(gap)
-            image = keeping_up(panels.client)
-            if not image:
-                self.frames_skipped += 1
-            try:
-                with panels.client.atomic():  # one wake-up of viser's event loop per browser
-                    panels.update(snap, frame=frame, plots=plots, image=image)
+            try:  # (no atomic block: most frames change nothing in a browser's own panels)
+                panels.update(snap)
             except Exception:
                 log.exception("panel update failed")
         self.frames_sent += 1
@@ -217,6 +257,20 @@ class StudioUI:
         ):
             pts = [p for stage, p in trail if stage in stages]
             self.scene.extend_path(key, np.array(pts) if len(pts) >= 2 else None, color=color)
+
+
+def live_text(studio: Any, snap: Any) -> str:
+    """The Live panel's status line: mode, sim time, contact and force."""
+    force = float(np.asarray(snap.obs.wrench_filtered)[2])
+    mode = studio.mode
+    if studio.estopped:
+        mode = "**STOPPED** (emergency stop)"
+    contact = "in contact" if snap.obs.in_contact else "no contact"
+    return (
+        f"Mode: {mode} · t = {snap.obs.t_s:.0f} s · {contact} · F = {force:4.1f} N"
+        if math.isfinite(force)
+        else f"Mode: {mode}"
+    )
 
 
 def _mask_of(snap: Any) -> np.ndarray | None:

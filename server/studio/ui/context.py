@@ -1,5 +1,5 @@
 """What a tab of the studio panels is given: the studio, its browser, the ways to act and to
-listen to studio events, and the live view a replay may borrow. A tab gets nothing else, so it
+listen to studio events, and the replay view of its Live panel. A tab gets nothing else, so it
 cannot call another tab or set its parent's state; tabs learn of each other's changes through
 the studio's events (`server.studio.events`)."""
 
@@ -23,11 +23,30 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 @dataclass
 class LiveView:
-    """The Live panel's ultrasound image and force plot; a replay holds them while it runs."""
+    """An ultrasound image and a force plot.
+
+    The studio's Live panel is one `LiveView` shared by every browser (the frame goes out once,
+    `server.studio.ui.app`). Each browser also has its own, hidden below it, that a replay of a
+    recorded session shows while it runs (`held`): a replay in one browser never covers the
+    live view, in that browser or another.
+    """
 
     us_image: Any
     force_plot: Any
-    held: bool = False
+    _held: bool = False
+
+    @property
+    def held(self) -> bool:
+        """Whether a replay is showing in this view (the view is visible only then when it is
+        a browser's replay view)."""
+        return self._held
+
+    @held.setter
+    def held(self, value: bool) -> None:
+        self._held = bool(value)
+        for handle in (self.us_image, self.force_plot):
+            if handle is not None:
+                handle.visible = self._held
 
     def show_image(self, image: np.ndarray) -> None:
         """Show an RGB frame."""
@@ -53,8 +72,7 @@ class TabContext:
         client: the browser.
         api_url: base URL of the REST API (for links).
         action: registers an input that only the controlling browser may use.
-        live: the Live panel's view.
-        plots: the scan plots' columns shared by every browser (`scan.SharedPlots`).
+        live: this browser's replay view (in the Live panel, hidden except while a replay runs).
     """
 
     studio: Studio
@@ -62,7 +80,6 @@ class TabContext:
     api_url: str
     action: Callable[[Any], Any]
     live: LiveView
-    plots: Any
     _unsubscribe: list[Callable[[], None]] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _closed: bool = False

@@ -7,7 +7,6 @@ hear of each other's changes through studio events.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -20,8 +19,9 @@ from server.studio.ui.notify import notify_errors
 from server.studio.ui.record import RecordTab
 from server.studio.ui.scan import ScanTab
 from server.studio.ui.setup import SetupStrip
-from server.studio.ui.stream import LiveFrame
 from server.studio.ui.train import TrainTab
+
+REPLAY_LABEL = "Replay: ultrasound (green: liver mask)"
 
 if TYPE_CHECKING:
     from server.studio.ui.app import StudioUI
@@ -51,28 +51,28 @@ class ClientPanels:
         self.take_btn = gui.add_button("Take control", icon=viser.Icon.HAND_GRAB)
         self.release_btn = gui.add_button("Release control", icon=viser.Icon.HAND_OFF)
         self.estop_btn = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.HAND_STOP)
-        # live view docked left of the 3D scene: the image sits beside the arm
-        self.live_panel = gui.add_panel()
-        with self.live_panel.add_tab("Live", viser.Icon.WAVE_SINE):
-            self.live_md = gui.add_markdown("")
-            self.us_image = gui.add_image(
-                np.zeros((256, 256, 3), np.uint8),
-                label="Ultrasound (green: liver mask)",
-                format="jpeg",
-                jpeg_quality=80,
+        # the Live panel (docked left of the 3D scene) is shared by every browser and drawn
+        # once per frame (`StudioUI`); this browser's replay view sits in it, hidden except while
+        # a replay of a recorded session runs
+        with ui.live_tab_lock, ui.live_tab:
+            self.live = LiveView(
+                gui.add_image(
+                    np.zeros((256, 256, 3), np.uint8),
+                    label=REPLAY_LABEL,
+                    format="jpeg",
+                    jpeg_quality=80,
+                    visible=False,
+                ),
+                gui.add_uplot(
+                    (np.zeros(2), np.zeros(2)),
+                    ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#1c7ed6", "width": 2}),
+                    title="Replay: contact force",
+                    aspect=1.6,
+                    scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
+                    visible=False,
+                ),
             )
-            self.force_plot = gui.add_uplot(
-                (np.zeros(2), np.zeros(2)),
-                ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#d9480f", "width": 2}),
-                title="Contact force",
-                aspect=1.6,
-                scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
-            )
-        self.live_panel.dock_left()
-        self.live_panel.set_width(330)
-        gui.main_panel.dock_right()
-        self.live = LiveView(self.us_image, self.force_plot)
-        self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live, ui.plots)
+        self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live)
         self.setup = SetupStrip(self.ctx, order=self.control_md.order - 1)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Record", viser.Icon.HAND_FINGER):
@@ -83,7 +83,6 @@ class ClientPanels:
             self.train = TrainTab(self.ctx)
         with tabs.add_tab("Scan", viser.Icon.PLAYER_PLAY):
             self.scan = ScanTab(self.ctx)
-        self._last_live = ""
 
         @self.take_btn.on_click
         @self.guard
@@ -137,37 +136,14 @@ class ClientPanels:
         return handle
 
     # ---- live --------------------------------------------------------------------------------
-    def update(self, snap: Any, *, frame: LiveFrame, plots: bool, image: bool = True) -> None:
-        """Draw one tick (UI thread) from the frame shared by every browser; `image=False`
-        skips the ultrasound image (this browser has not taken the previous one yet)."""
-        force = float(np.asarray(snap.obs.wrench_filtered)[2])
-        if not self.live.held:
-            if image:
-                self.live.show_jpeg(frame.us_jpeg)
-            if plots and frame.force_t_s.size >= 2:
-                self.live.show_force(frame.force_t_s, frame.force_n)
-        live = self._live_text(snap, force)
-        if live != self._last_live:
-            self.live_md.content = live
-            self._last_live = live
+    def update(self, snap: Any) -> None:
+        """Draw one tick in this browser's tabs (UI thread); the Live panel is drawn once for
+        every browser (`StudioUI`)."""
         self.record.update(snap)
-        self.scan.update(snap, plots=plots)
         self.library.update(snap)
         self.train.update()
         if self.setup is not None:
             self.setup.update()
-
-    def _live_text(self, snap: Any, force: float) -> str:
-        s = self.studio
-        mode = s.mode
-        if s.estopped:
-            mode = "**STOPPED** (emergency stop)"
-        contact = "in contact" if snap.obs.in_contact else "no contact"
-        return (
-            f"Mode: {mode} · t = {snap.obs.t_s:.0f} s · {contact} · F = {force:4.1f} N"
-            if math.isfinite(force)
-            else f"Mode: {mode}"
-        )
 
     def close(self) -> None:
         """The browser left: its event subscriptions end with it."""

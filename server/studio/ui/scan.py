@@ -1,6 +1,7 @@
-"""Scan tab: model, placement, strategy, S2 method, breathing; Start / Stop; stage indicator and
-live plots of force, phase, phase velocity, the progress along the demos' mean path (estimated
-and true) and the S1 image-state error; the outcome and report."""
+"""Scan tab: model, placement, strategy, S2 method, breathing; Start / Stop; the outcome and
+report. The Live panel (shared by every browser) shows the stage and the live plots of phase,
+phase velocity, the progress along the demos' mean path (estimated and true) and the S1
+image-state error (`ScanLive`)."""
 
 from __future__ import annotations
 
@@ -96,6 +97,77 @@ class SharedPlots:
         return self._value
 
 
+class ScanLive:
+    """The scan's stage line and live plots (phase, progress; S1's image-state error), in the
+    Live panel that every browser shares: drawn once per frame, whatever the number of
+    browsers (UI thread).
+
+    Args:
+        studio: the studio.
+        gui: the server's GUI (the caller opens the Live panel's tab as the context).
+    """
+
+    def __init__(self, studio: Any, gui: Any) -> None:
+        self.studio = studio
+        self.plots = SharedPlots()
+        self.stage_md = gui.add_markdown("**Stage:** idle")
+        self.phase_plot = gui.add_uplot(
+            tuple(np.zeros(2) for _ in PHASE_PLOT_SERIES),
+            (
+                {"label": "t (s)"},
+                {"label": "phase φ", "stroke": "#1864ab", "width": 2},
+                {"label": "φ̇ ×20", "stroke": "#e67700"},
+                {"label": "progress of φ", "stroke": "#2b8a3e", "dash": (6.0, 4.0)},
+                {"label": "true progress", "stroke": "#c92a2a", "width": 2},
+            ),
+            title="Phase, phase velocity, and progress along the demos' mean path",
+            aspect=2.2,
+            scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.05)}},
+        )
+        self.err_plot = gui.add_uplot(
+            (np.zeros(2), np.zeros(2)),
+            ({"label": "t (s)"}, {"label": "‖ξ−ξr‖ (S1)", "stroke": "#5f3dc4", "width": 2}),
+            title="Image-state error",
+            aspect=2.2,
+            scales={"x": {"time": False}},
+        )
+        self._last_stage = ""
+        self._plotted: Any = None  # the columns shown last
+
+    def update(self, *, plots: bool) -> None:
+        """Stage and plots (UI thread)."""
+        status = self.studio.scans.status()
+        live = status.get("live") or {}
+        if status.get("state") == "running":
+            stage = str(live.get("stage", ""))
+            text = f"**Stage:** {STAGE_NAMES.get(stage, stage or 'starting')}"
+            if stage == "s2":  # which policy imitates: "S2 · imitation (ProMP)"
+                text += f" ({method_label(str(status.get('options', {}).get('method', 'enbip')))})"
+            if live.get("waypoint", -1) >= 0:
+                text += f" · waypoint {live['waypoint']}"
+            phase = live.get("phase")
+            if phase is not None and math.isfinite(phase):
+                text += f" · φ = {phase:.3f}"
+            if live.get("message"):
+                text += f"  \n{live['message']}"
+        elif status.get("state") == "finished":
+            text = f"**Stage:** finished — {status.get('outcome')}"
+        else:
+            text = "**Stage:** idle"
+        if text != self._last_stage:
+            self.stage_md.content = text
+            self._last_stage = text
+        if plots and status.get("state") == "running":
+            self._plot()
+
+    def _plot(self) -> None:
+        got = self.plots.get(self.studio.scans.history)
+        if got is None or got is self._plotted:
+            return
+        self.phase_plot.data, self.err_plot.data = got
+        self._plotted = got
+
+
 class ScanTab:
     """Autonomous scans for one browser."""
 
@@ -130,30 +202,10 @@ class ScanTab:
         )
         self.stop_btn = act(gui.add_button("Stop scan", icon=viser.Icon.PLAYER_STOP))
         self.wait_md = gui.add_markdown("", visible=False)
-        self.stage_md = gui.add_markdown("**Stage:** idle")
-        self.phase_plot = gui.add_uplot(
-            tuple(np.zeros(2) for _ in PHASE_PLOT_SERIES),
-            (
-                {"label": "t (s)"},
-                {"label": "phase φ", "stroke": "#1864ab", "width": 2},
-                {"label": "φ̇ ×20", "stroke": "#e67700"},
-                {"label": "progress of φ", "stroke": "#2b8a3e", "dash": (6.0, 4.0)},
-                {"label": "true progress", "stroke": "#c92a2a", "width": 2},
-            ),
-            title="Phase, phase velocity, and progress along the demos' mean path",
-            aspect=2.2,
-            scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 1.05)}},
-        )
-        self.err_plot = gui.add_uplot(
-            (np.zeros(2), np.zeros(2)),
-            ({"label": "t (s)"}, {"label": "‖ξ−ξr‖ (S1)", "stroke": "#5f3dc4", "width": 2}),
-            title="Image-state error",
-            aspect=2.2,
-            scales={"x": {"time": False}},
+        self.live_md = gui.add_markdown(
+            "The scan's stage and live plots are in the **Live** panel, under the force."
         )
         self.result_md = gui.add_markdown("")
-        self._last_stage = ""
-        self._plotted: Any = None  # the shared columns this browser was sent last
         guard(self.refresh_models)()
         ctx.subscribe(StudioEvent.MODELS_CHANGED, lambda event: self.refresh_models())
         ctx.subscribe(StudioEvent.JOB_FINISHED, lambda event: self.refresh_gate())
@@ -219,39 +271,6 @@ class ScanTab:
         current = self.seg.value
         self.seg.options = segs
         self.seg.value = current if current in segs else SEG_OF_MODEL
-
-    def update(self, snap: Any, *, plots: bool) -> None:
-        """Stage, plots and outcome (UI thread)."""
-        status = self.studio.scans.status()
-        live = status.get("live") or {}
-        if status.get("state") == "running":
-            stage = str(live.get("stage", ""))
-            text = f"**Stage:** {STAGE_NAMES.get(stage, stage or 'starting')}"
-            if stage == "s2":  # which policy imitates: "S2 · imitation (ProMP)"
-                text += f" ({method_label(str(status.get('options', {}).get('method', 'enbip')))})"
-            if live.get("waypoint", -1) >= 0:
-                text += f" · waypoint {live['waypoint']}"
-            phase = live.get("phase")
-            if phase is not None and math.isfinite(phase):
-                text += f" · φ = {phase:.3f}"
-            if live.get("message"):
-                text += f"  \n{live['message']}"
-        elif status.get("state") == "finished":
-            text = f"**Stage:** finished — {status.get('outcome')}"
-        else:
-            text = "**Stage:** idle"
-        if text != self._last_stage:
-            self.stage_md.content = text
-            self._last_stage = text
-        if plots and status.get("state") == "running":
-            self._plot()
-
-    def _plot(self) -> None:
-        got = self.ctx.plots.get(self.studio.scans.history)
-        if got is None or got is self._plotted:
-            return
-        self.phase_plot.data, self.err_plot.data = got
-        self._plotted = got
 
     def _show_result(self, scan_id: str) -> None:
         try:

@@ -1,11 +1,10 @@
 """The live stream to many browsers: each frame is prepared once and fanned out.
 
 Per UI frame the ultrasound view (B-mode with the mask overlaid) is JPEG-encoded once and the
-force history is built once; every browser's panels get the same bytes and arrays. A browser
-whose connection has not taken the previous updates yet (a slow network, a busy tab) is
-skipped for that frame: viser keeps only the newest value of each element in a client's queue
-anyway, so a watcher that falls behind gets fewer frames, and the UI thread's work per frame
-stays one encode plus a few cheap assignments per browser, whatever the browsers do.
+force history is built once, into the Live panel that every browser shares: one message each,
+whatever the number of browsers. viser keeps only the newest value of each element for a
+connection that has not taken the previous one yet (a slow network, a busy tab), so a watcher
+that falls behind gets fewer frames, never a slower loop.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from server.studio.ui.us_view import overlay_mask
 
 JPEG_QUALITY = 80
 FORCE_WINDOW_S = 10.0
-BACKLOG_LIMIT = 8  # messages still queued for a browser before it skips a frame
 
 
 @dataclass(frozen=True)
@@ -60,6 +58,9 @@ class FrameMaker:
         self._t: deque[float] = deque()
         self._f: deque[float] = deque()
         self.frames = 0
+        self.new_images = 0  # frames whose image differs from the frame before (viser sends
+        # only those: a still probe off the skin shows the same dark fan tick after tick)
+        self._last_jpeg = b""
 
     def track(self, snap: Any) -> None:
         """Extend the force window with this snapshot (also while nobody watches, so that a
@@ -80,36 +81,29 @@ class FrameMaker:
         obs = snap.obs
         self.track(snap)
         self.frames += 1
+        jpeg = encode_jpeg(overlay_mask(np.asarray(obs.ultrasound), mask))
+        if jpeg != self._last_jpeg:
+            self.new_images += 1
+            self._last_jpeg = jpeg
         return LiveFrame(
             tick=int(snap.tick),
-            us_jpeg=encode_jpeg(overlay_mask(np.asarray(obs.ultrasound), mask)),
+            us_jpeg=jpeg,
             force_t_s=np.fromiter(self._t, dtype=np.float32, count=len(self._t)),
             force_n=np.fromiter(self._f, dtype=np.float32, count=len(self._f)),
         )
 
 
-def backlog(client: Any) -> int:
-    """Messages queued for one browser that its connection has not taken yet (0 when viser
-    does not say). viser's per-client queue drops each message once it is sent."""
-    try:
-        buffer = client._websock_connection._state.message_buffer
-        return len(buffer.message_from_id)
-    except AttributeError:
-        return 0
-
-
-def keeping_up(client: Any, *, limit: int = BACKLOG_LIMIT) -> bool:
-    """Whether a browser has taken (nearly) everything sent to it so far."""
-    return backlog(client) <= limit
-
-
 class RateGovernor:
     """The UI frame rate, lowered while the 20 Hz loop misses ticks and raised again when it
-    keeps time (additive increase, multiplicative decrease), so watchers never slow the loop:
-    they get fewer frames instead.
+    keeps time, so watchers never slow the loop: they get fewer frames instead.
 
-    The floor is low (2 Hz) because the loop comes first: with 30 watchers on this 2-core
-    machine every frame sent to all of them costs the loop's interpreter lock ~70 ms of Python.
+    Once per window: more late ticks than tolerated multiply the rate by `decrease`; a window
+    without any late tick multiplies it by `boost` (at least `increase_hz` more), and one with
+    a few, within the tolerance, adds `increase_hz`. The rate climbs back quickly once the loop
+    has room (2 → 20 Hz in 50 s, where steps of 1 Hz took 90 s) and creeps near its limit.
+
+    The floor is low (2 Hz) because the loop comes first: on this 2-core machine every frame
+    costs the loop's interpreter lock the Live panel's encode and a send per watcher.
 
     Args:
         max_hz: the rate when the loop keeps time (the loop's own rate).
@@ -119,7 +113,8 @@ class RateGovernor:
             misses one now and then on its own: the camera frame of a scan's DETECT takes
             ~0.2 s to render).
         decrease: factor on the rate after a window with more late ticks than tolerated.
-        increase_hz: added to the rate after a window without.
+        increase_hz: added to the rate after a window with late ticks within the tolerance.
+        boost: factor on the rate after a window without a late tick.
     """
 
     def __init__(
@@ -131,15 +126,24 @@ class RateGovernor:
         tolerated: float = 0.01,
         decrease: float = 0.6,
         increase_hz: float = 1.0,
+        boost: float = 1.25,
     ) -> None:
-        if not 0.0 < min_hz <= max_hz or not 0.0 < decrease < 1.0 or increase_hz <= 0.0:
-            raise ValueError("need 0 < min_hz <= max_hz, 0 < decrease < 1, increase_hz > 0")
+        if (
+            not 0.0 < min_hz <= max_hz
+            or not 0.0 < decrease < 1.0
+            or increase_hz <= 0.0
+            or boost < 1.0
+        ):
+            raise ValueError(
+                "need 0 < min_hz <= max_hz, 0 < decrease < 1, increase_hz > 0, boost >= 1"
+            )
         self.max_hz = max_hz
         self.min_hz = min_hz
         self.window_s = window_s
         self.tolerated = tolerated
         self.decrease = decrease
         self.increase_hz = increase_hz
+        self.boost = boost
         self.rate_hz = max_hz
         self._t0: float | None = None
         self._missed0 = 0
@@ -151,8 +155,11 @@ class RateGovernor:
         elif now_s - self._t0 >= self.window_s:
             late = missed_total - self._missed0
             if late > self.tolerated * self.window_s * self.max_hz:
-                self.rate_hz = max(self.min_hz, self.rate_hz * self.decrease)
+                rate = self.rate_hz * self.decrease
+            elif late == 0:
+                rate = max(self.rate_hz * self.boost, self.rate_hz + self.increase_hz)
             else:
-                self.rate_hz = min(self.max_hz, self.rate_hz + self.increase_hz)
+                rate = self.rate_hz + self.increase_hz
+            self.rate_hz = min(self.max_hz, max(self.min_hz, rate))
             self._t0, self._missed0 = now_s, missed_total
         return 1.0 / self.rate_hz
