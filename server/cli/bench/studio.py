@@ -86,6 +86,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=20.0, help="measurement window in seconds (default 20)"
     )
     parser.add_argument(
+        "--settle",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="with --headless-clients: after the watchers joined (building their panels makes "
+        "the loop late and the UI rate drop), wait until the UI rate is back at 20 Hz, at most "
+        "S seconds, before measuring (default 30; 0 measures at once); the wait is reported",
+    )
+    parser.add_argument(
         "--rig",
         choices=("sim", "fake"),
         default="sim",
@@ -120,6 +129,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     headless = bool(args.headless_clients)
     n = args.clients if args.clients is not None else (args.browsers if not headless else 0)
     most = 100 if headless else 10
+    if not 0.0 <= args.settle <= 600.0:
+        raise InvalidArgument(f"--settle must be 0-600 seconds, got {args.settle}")
     if not 0 <= n <= most or not 2.0 <= args.seconds <= 600.0:
         what = "--clients" if headless else "--clients (or --browsers)"
         raise InvalidArgument(f"use {what} in [0, {most}] and --seconds in [2, 600]")
@@ -150,7 +161,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     try:
         if headless:
-            measured = _measure_headless(running, n, args.seconds, use_scan, fox, args.seg_model)
+            measured = _measure_headless(
+                running, n, args.seconds, use_scan, fox, args.seg_model, args.settle
+            )
         else:
             measured = _measure_browsers(
                 running, n, args.seconds, use_scan, (width, height), args.seg_model
@@ -221,6 +234,19 @@ class _Drive:
     def scan_state(self) -> Any:
         """The last scan's state (None without scans)."""
         return self.studio.scans.status().get("state") if self.use_scan else None
+
+
+def _settle(running: Any, drive: Any, most_s: float) -> float:
+    """Wait (the drive going on) until the UI's rate is back at its maximum, at most `most_s`
+    seconds; returns the seconds waited."""
+    t0 = time.monotonic()
+    governor = getattr(running.ui, "governor", None)
+    while governor is not None and time.monotonic() - t0 < most_s:
+        if governor.rate_hz >= governor.max_hz:
+            break
+        drive.step()
+        time.sleep(0.25)
+    return round(time.monotonic() - t0, 1)
 
 
 def _ui_rate(ui: Any) -> float | None:
@@ -309,6 +335,7 @@ def _measure_headless(
     use_scan: bool,
     foxglove_clients: int = 0,
     seg_model: str = "",
+    settle_s: float = 0.0,
 ) -> dict[str, Any]:
     from server.errors import InvalidArgument
 
@@ -339,11 +366,13 @@ def _measure_headless(
             drive.step()
             time.sleep(0.25)
     time.sleep(2.0)
+    settled = _settle(running, drive, settle_s if watchers is not None else 0.0)
     if watchers is not None:
         assert watchers.stdin is not None
         watchers.stdin.write("go\n")
         watchers.stdin.flush()
     ui0 = (running.ui.frames_sent, running.ui.frames.new_images)
+    rate0 = _ui_rate(running.ui)  # after the watchers joined (building 30 panels is work)
     window = _window(studio, drive, seconds, f"{n} headless watchers")
     elapsed = window["elapsed"]
     ui_frames = running.ui.frames_sent - ui0[0]
@@ -365,6 +394,8 @@ def _measure_headless(
         # of those, frames whose image changed: the most a watcher can count (viser does not
         # send an image equal to the one before, e.g. the dark fan while the probe is lifted)
         "ui_new_images_per_s": round(ui_new / elapsed, 2),
+        "settle_s": settled,
+        "ui_rate_hz_at_start": rate0,
         "ui_rate_hz_at_end": _ui_rate(running.ui),
         "watchers_ready": ready if watchers is not None else 0,
         "kB_per_s_per_client_median": round(float(np.median(kbps)), 1) if kbps else 0.0,

@@ -109,9 +109,10 @@ class RateGovernor:
         max_hz: the rate when the loop keeps time (the loop's own rate).
         min_hz: the lowest rate (watchers still see the scan move).
         window_s: how often the loop's counters are looked at.
-        tolerated: share of late ticks in a window that does not lower the rate (the loop
-            misses one now and then on its own: the camera frame of a scan's DETECT takes
-            ~0.2 s to render).
+        tolerated: share of late ticks in a window that does not lower the rate: 2 in 100.
+            The loop misses one or two now and then on its own (the camera frame of a scan's
+            DETECT takes ~0.2 s to render); with 1 in 100, two such ticks in one window cut
+            the rate to 12 Hz while the loop missed 0.25 % of its ticks in all.
         decrease: factor on the rate after a window with more late ticks than tolerated.
         increase_hz: added to the rate after a window with late ticks within the tolerance.
         boost: factor on the rate after a window without a late tick.
@@ -123,7 +124,7 @@ class RateGovernor:
         max_hz: float = 20.0,
         min_hz: float = 2.0,
         window_s: float = 5.0,
-        tolerated: float = 0.01,
+        tolerated: float = 0.02,
         decrease: float = 0.6,
         increase_hz: float = 1.0,
         boost: float = 1.25,
