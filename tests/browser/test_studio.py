@@ -211,13 +211,19 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     # S1's first sub-stage can pass before a loaded machine's software render shows it
     page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
     assert studio.mode == "scan"
+    live_tab = page.get_by_role("tab", name="Live")
+    phase_tab = page.get_by_role("tab", name="Phase")  # the Live panel's plots
+    phase_tab.click(force=True)
     plot = page.locator(".uplot", has_text="Phase, phase velocity, and progress")
     before = plot.screenshot()
     _shot(page, "scan_s1")
+    live_tab.click(force=True)  # the stage line, under the force plot
     page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=30_000)
+    phase_tab.click(force=True)
     page.wait_for_timeout(2000)
     after = plot.screenshot()
     assert before != after  # the phase plot moved on
+    live_tab.click(force=True)
     assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None
     client = running.ui.server.get_clients()[page.client_id]
     probe = studio.latest().obs.T_base_probe[:3, 3]

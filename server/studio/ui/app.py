@@ -64,6 +64,7 @@ class StudioUI:
         gui = self.server.gui
         self.live_panel = gui.add_panel()
         self.live_tab = self.live_panel.add_tab("Live", viser.Icon.WAVE_SINE)
+        phase_tab = self.live_panel.add_tab("Phase", viser.Icon.CHART_LINE)
         # browsers connect on viser's worker threads, and a tab is a context one thread at a time
         self.live_tab_lock = threading.Lock()
         with self.live_tab:
@@ -83,7 +84,7 @@ class StudioUI:
                     scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
                 ),
             )
-            self.scan_live = ScanLive(studio, gui)  # the scan's stage and plots
+            self.scan_live = ScanLive(studio, gui, phase_tab)  # the scan's stage and plots
         self.live_panel.dock_left()
         self.live_panel.set_width(330)
         gui.main_panel.dock_right()

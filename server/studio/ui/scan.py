@@ -102,15 +102,25 @@ class ScanLive:
     Live panel that every browser shares: drawn once per frame, whatever the number of
     browsers (UI thread).
 
+    The stage line sits under the force plot; the plots have a tab of their own (`plots_tab`),
+    so a browser draws them only while it shows that tab.
+
     Args:
         studio: the studio.
-        gui: the server's GUI (the caller opens the Live panel's tab as the context).
+        gui: the server's GUI (the caller opens the Live panel's Live tab as the context).
+        plots_tab: the Live panel's tab for the plots.
     """
 
-    def __init__(self, studio: Any, gui: Any) -> None:
+    def __init__(self, studio: Any, gui: Any, plots_tab: Any) -> None:
         self.studio = studio
         self.plots = SharedPlots()
         self.stage_md = gui.add_markdown("**Stage:** idle")
+        with plots_tab:
+            self._add_plots(gui)
+        self._last_stage = ""
+        self._plotted: Any = None  # the columns shown last
+
+    def _add_plots(self, gui: Any) -> None:
         self.phase_plot = gui.add_uplot(
             tuple(np.zeros(2) for _ in PHASE_PLOT_SERIES),
             (
@@ -131,8 +141,6 @@ class ScanLive:
             aspect=2.2,
             scales={"x": {"time": False}},
         )
-        self._last_stage = ""
-        self._plotted: Any = None  # the columns shown last
 
     def update(self, *, plots: bool) -> None:
         """Stage and plots (UI thread)."""
@@ -203,7 +211,8 @@ class ScanTab:
         self.stop_btn = act(gui.add_button("Stop scan", icon=viser.Icon.PLAYER_STOP))
         self.wait_md = gui.add_markdown("", visible=False)
         self.live_md = gui.add_markdown(
-            "The scan's stage and live plots are in the **Live** panel, under the force."
+            "The scan's stage is in the **Live** panel, under the force; its phase and image-state"
+            " plots in that panel's **Phase** tab."
         )
         self.result_md = gui.add_markdown("")
         guard(self.refresh_models)()
