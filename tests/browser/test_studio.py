@@ -135,6 +135,10 @@ def test_record_a_demo_by_dragging_and_find_it_in_the_library(open_page: Any, ru
     _wait(lambda: "**bad**" in panels.library.info_md.content, what="the Library to refresh")
     page.get_by_role("button", name="Replay").click(force=True)
     page.get_by_text("Replay t =").first.wait_for(timeout=20_000)  # the timeline plays
+    # the replay plays in this browser's own view, under the live one every browser shares
+    page.get_by_text("Replay: ultrasound").first.wait_for(timeout=10_000)
+    assert panels.live.held and panels.live.us_image.visible
+    assert running.ui.live.us_image.visible
     page.wait_for_timeout(1500)
     _shot(page, "library")
 

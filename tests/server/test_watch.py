@@ -360,3 +360,17 @@ def test_the_ui_rate_drops_while_the_loop_misses_ticks_and_comes_back() -> None:
         RateGovernor(min_hz=0.0)
     with pytest.raises(ValueError):
         RateGovernor(boost=0.9)
+
+
+def test_a_replay_shows_its_own_view_and_hides_it_after() -> None:
+    from types import SimpleNamespace
+
+    from server.studio.ui.context import LiveView
+
+    image, plot = SimpleNamespace(visible=False), SimpleNamespace(visible=False)
+    view = LiveView(image, plot)
+    assert not view.held
+    view.held = True  # a replay starts in this browser: its own view appears
+    assert view.held and image.visible and plot.visible
+    view.held = False
+    assert not image.visible and not plot.visible

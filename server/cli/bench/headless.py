@@ -5,8 +5,9 @@ Each watcher speaks viser's websocket protocol as the browser client does (viser
 rejects any other version), sends one `ViewerCameraMessage` (viser counts a client as connected
 and runs the studio's per-browser set-up only after the first camera message), then reads the
 server's windows: `[u64 msgpack size][u64 zstd size][zstd(msgpack {messages, ...})][raw
-buffers]`. It counts the updates of the ultrasound image in its panels (a `GuiUpdateMessage`
-carrying `_data` for the `GuiImageMessage` labelled "Ultrasound ...") and the bytes received.
+buffers]`. It counts the updates of the ultrasound image of the Live panel every browser shares
+(a `GuiUpdateMessage` carrying `_data` for the `GuiImageMessage` labelled "Ultrasound ...") and
+the bytes received.
 No rendering, so the figure measures the server, not the watcher's WebGL.
 
 Run many of them in one process, apart from the studio (their decoding must not share the
