@@ -69,20 +69,8 @@ class StudioUI:
         self.live_tab_lock = threading.Lock()
         with self.live_tab:
             self.live_md = gui.add_markdown("")
-            self.live = LiveView(
-                gui.add_image(
-                    np.zeros((256, 256, 3), np.uint8),
-                    label=US_LABEL,
-                    format="jpeg",
-                    jpeg_quality=80,
-                ),
-                gui.add_uplot(
-                    (np.zeros(2), np.zeros(2)),
-                    ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#d9480f", "width": 2}),
-                    title="Contact force",
-                    aspect=1.6,
-                    scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
-                ),
+            self.live = LiveView.add(
+                gui, label=US_LABEL, force_title="Contact force", stroke="#d9480f"
             )
             self.scan_live = ScanLive(studio, gui, phase_tab)  # the scan's stage and plots
         self.live_panel.dock_left()

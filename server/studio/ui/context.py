@@ -35,6 +35,29 @@ class LiveView:
     force_plot: Any
     _held: bool = False
 
+    @classmethod
+    def add(
+        cls, gui: Any, *, label: str, force_title: str, stroke: str, visible: bool = True
+    ) -> LiveView:
+        """An image and a force plot added to `gui`'s current container."""
+        return cls(
+            gui.add_image(
+                np.zeros((256, 256, 3), np.uint8),
+                label=label,
+                format="jpeg",
+                jpeg_quality=80,
+                visible=visible,
+            ),
+            gui.add_uplot(
+                (np.zeros(2), np.zeros(2)),
+                ({"label": "t (s)"}, {"label": "force z (N)", "stroke": stroke, "width": 2}),
+                title=force_title,
+                aspect=1.6,
+                scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
+                visible=visible,
+            ),
+        )
+
     @property
     def held(self) -> bool:
         """Whether a replay is showing in this view (the view is visible only then when it is

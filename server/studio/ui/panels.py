@@ -10,7 +10,6 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import viser
 
 from server.studio.ui.context import LiveView, TabContext
@@ -55,22 +54,12 @@ class ClientPanels:
         # once per frame (`StudioUI`); this browser's replay view sits in it, hidden except while
         # a replay of a recorded session runs
         with ui.live_tab_lock, ui.live_tab:
-            self.live = LiveView(
-                gui.add_image(
-                    np.zeros((256, 256, 3), np.uint8),
-                    label=REPLAY_LABEL,
-                    format="jpeg",
-                    jpeg_quality=80,
-                    visible=False,
-                ),
-                gui.add_uplot(
-                    (np.zeros(2), np.zeros(2)),
-                    ({"label": "t (s)"}, {"label": "force z (N)", "stroke": "#1c7ed6", "width": 2}),
-                    title="Replay: contact force",
-                    aspect=1.6,
-                    scales={"x": {"time": False}, "y": {"auto": False, "range": (0.0, 25.0)}},
-                    visible=False,
-                ),
+            self.live = LiveView.add(
+                gui,
+                label=REPLAY_LABEL,
+                force_title="Replay: contact force",
+                stroke="#1c7ed6",
+                visible=False,
             )
         self.ctx = TabContext(self.studio, client, ui.api_url, self.action, self.live)
         self.setup = SetupStrip(self.ctx, order=self.control_md.order - 1)

@@ -69,11 +69,11 @@ def phase_plot_data(history: list[dict[str, Any]]) -> tuple[np.ndarray, ...]:
 
 
 class SharedPlots:
-    """The scan plots' columns, built once per new tick for every browser (UI thread).
+    """The scan plots' columns, built once per new tick (UI thread).
 
-    Every browser shows the same history: with 30 watchers, building the columns per browser
-    from the whole history was 30 times the work. The columns are float32, half the bytes each
-    browser receives.
+    The plots are in the Live panel every browser shares (`ScanLive`), so they are built once
+    whatever the number of browsers, and only when the history has a new tick. The columns are
+    float32, half the bytes each browser receives.
     """
 
     def __init__(self) -> None:
