@@ -78,6 +78,22 @@ def _moved_along_x(studio: Any, T: np.ndarray) -> bool:
     return True
 
 
+def _element_shot(locator: Any, tries: int = 5) -> bytes:
+    """A screenshot of one element; again if the element was replaced meanwhile (a plot whose
+    tab was just opened is drawn anew when its next data arrives)."""
+    from playwright.sync_api import Error
+
+    locator.wait_for(state="visible", timeout=20_000)
+    for k in range(tries):
+        try:
+            return bytes(locator.screenshot())
+        except Error as exc:
+            if "not attached" not in str(exc) or k == tries - 1:
+                raise
+            locator.page.wait_for_timeout(300)
+    raise AssertionError("unreachable")
+
+
 def _shot(page: Any, name: str) -> None:
     import os
     from pathlib import Path
@@ -219,13 +235,13 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     phase_tab = page.get_by_role("tab", name="Phase")  # the Live panel's plots
     phase_tab.click(force=True)
     plot = page.locator(".uplot", has_text="Phase, phase velocity, and progress")
-    before = plot.screenshot()
+    before = _element_shot(plot)
     _shot(page, "scan_s1")
     live_tab.click(force=True)  # the stage line, under the force plot
     page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=30_000)
     phase_tab.click(force=True)
     page.wait_for_timeout(2000)
-    after = plot.screenshot()
+    after = _element_shot(plot)
     assert before != after  # the phase plot moved on
     live_tab.click(force=True)
     assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None

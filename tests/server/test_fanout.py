@@ -5,6 +5,7 @@ every watcher still gets every update."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import socket
 import time
 from typing import Any
@@ -14,6 +15,13 @@ import pytest
 
 from server.cli.bench import headless
 from server.studio.ui import fanout
+
+
+def _run(coro: Any) -> Any:
+    """`asyncio.run` on a thread of its own: a browser test's Playwright (sync API) may hold
+    an event loop on the main thread for the rest of the session."""
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, coro).result()
 
 
 def _window() -> list[Any]:
@@ -51,7 +59,7 @@ def _produce(producer: Any, window: list[Any]) -> bytes:
         assert len(sock.sent) == 1
         return sock.sent[0]
 
-    return asyncio.run(run())
+    return _run(run())
 
 
 def test_a_window_is_encoded_byte_for_byte_as_viser_does(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -135,7 +143,7 @@ def test_watchers_of_the_shared_panel_share_its_windows_and_get_every_frame() ->
                 c.us_frames -= s
             return counts
 
-        counts = asyncio.run(asyncio.wait_for(watch(), 120))
+        counts = _run(asyncio.wait_for(watch(), 120))
         assert not [c.error for c in counts if c.error]
         assert [c.us_frames for c in counts] == [frames] * n  # every watcher, every frame
         cache = fanout.cache_of(server._websock_server._broadcast_buffer)
