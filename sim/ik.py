@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.errors import UnreachableError
-from sim.linalg import cross3
+from sim.linalg import cross3, norm
 from sim.ur3 import (
     JOINT_LOWER_RAD,
     JOINT_UPPER_RAD,
@@ -43,14 +43,14 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     """(3,) rotation vector of a rotation matrix (axis * angle), robust near 0 and pi."""
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
     # atan2(sin, cos), not acos(cos): acos is ill-conditioned near 0 and near pi
-    angle = math.atan2(0.5 * float(np.linalg.norm(v)), (float(np.trace(R)) - 1.0) / 2.0)
+    angle = math.atan2(0.5 * norm(v), (float(np.trace(R)) - 1.0) / 2.0)
     if angle < 1e-7:
         return v / 2.0
     if angle > math.pi - 1e-4:
         # axis from the symmetric part: R = 2 a a^T - I at angle pi
         A = (R + np.eye(3)) / 2.0
         axis = A[:, int(np.argmax(np.diag(A)))]
-        axis = axis / np.linalg.norm(axis)
+        axis = axis / norm(axis)
         if axis @ v < 0:
             axis = -axis
         return axis * angle
@@ -59,8 +59,8 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 def pose_error(T_target: np.ndarray, T: np.ndarray) -> tuple[float, float]:
     """Position error (m) and rotation angle error (rad) between two poses."""
-    dp = float(np.linalg.norm(T_target[:3, 3] - T[:3, 3]))
-    dr = float(np.linalg.norm(so3_log(T_target[:3, :3] @ T[:3, :3].T)))
+    dp = norm(T_target[:3, 3] - T[:3, 3])
+    dr = norm(so3_log(T_target[:3, :3] @ T[:3, :3].T))
     return dp, dr
 
 
@@ -123,9 +123,7 @@ class IKSolver:
             e = np.concatenate(
                 [T_target[:3, 3] - T[:3, 3], so3_log(T_target[:3, :3] @ T[:3, :3].T)]
             )
-            if np.linalg.norm(e[:3]) < cfg.pos_tol_m * 0.1 and np.linalg.norm(e[3:]) < (
-                cfg.rot_tol_rad * 0.1
-            ):
+            if norm(e[:3]) < cfg.pos_tol_m * 0.1 and norm(e[3:]) < (cfg.rot_tol_rad * 0.1):
                 break
             JJt = J @ J.T + cfg.damping * np.eye(6)
             J_pinv = J.T @ np.linalg.solve(JJt, np.eye(6))

@@ -25,6 +25,7 @@ from sim.camera import CameraConfig, RGBDCamera, SimRGBDFrame
 from sim.contact import ContactState, FTSensor, SkinContact
 from sim.errors import CommandError, SimError, UnreachableError
 from sim.ik import IKSolver, probe_pose, so3_log
+from sim.linalg import norm
 from sim.phantom import BED_TOP_Z_BASE_M, Phantom
 from sim.ur3 import (
     EFFORT_LIMITS_NM,
@@ -116,7 +117,7 @@ def check_pose(T: np.ndarray, what: str = "T_base_probe") -> np.ndarray:
 def _rotation_step(R_from: np.ndarray, R_to: np.ndarray, max_angle: float) -> np.ndarray:
     """R_from turned towards R_to by at most max_angle (geodesic)."""
     w = so3_log(R_to @ R_from.T)
-    angle = float(np.linalg.norm(w))
+    angle = norm(w)
     if angle <= max_angle:
         return R_to.copy()
     k = w / angle * max_angle
@@ -302,8 +303,8 @@ class SimRig:
         d = T[:3, 3] - self._p_nom
         if self._admittance_on and self._admittance.config.z_reference == "held":
             d[2] = 0.0
-        self._lin_step_m = float(np.linalg.norm(d)) / per_tick
-        self._ang_step_rad = float(np.linalg.norm(so3_log(T[:3, :3] @ self._T_ref[:3, :3].T)))
+        self._lin_step_m = norm(d) / per_tick
+        self._ang_step_rad = norm(so3_log(T[:3, :3] @ self._T_ref[:3, :3].T))
         self._ang_step_rad /= per_tick
         self._T_target = T
 
@@ -431,7 +432,7 @@ class SimRig:
         d = self._T_target[:3, 3] - self._p_nom
         if held:
             d[2] = 0.0
-        dist = float(np.linalg.norm(d))
+        dist = norm(d)
         step_max = min(self.servo.max_linear_speed_m_s * dt, max(self._lin_step_m, 1e-6))
         self._p_nom = self._p_nom + (d if dist <= step_max else d * (step_max / dist))
         p = self._p_nom.copy()
