@@ -231,18 +231,16 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     # S1's first sub-stage can pass before a loaded machine's software render shows it
     page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
     assert studio.mode == "scan"
+    _shot(page, "scan_s1")
+    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=60_000)  # the stage line
     live_tab = page.get_by_role("tab", name="Live")
     phase_tab = page.get_by_role("tab", name="Phase")  # the Live panel's plots
     phase_tab.click(force=True)
     plot = page.locator(".uplot", has_text="Phase, phase velocity, and progress")
     before = _element_shot(plot)
-    _shot(page, "scan_s1")
-    live_tab.click(force=True)  # the stage line, under the force plot
-    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=30_000)
-    phase_tab.click(force=True)
     page.wait_for_timeout(2000)
     after = _element_shot(plot)
-    assert before != after  # the phase plot moved on
+    assert before != after  # the phase plot moves on during S2
     live_tab.click(force=True)
     assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None
     client = running.ui.server.get_clients()[page.client_id]
