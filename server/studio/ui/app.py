@@ -34,7 +34,6 @@ UI_RATE_HZ = 20.0
 PLOT_EVERY = 2  # plots at 10 Hz
 PLAN_PERIOD_S = 0.2  # the scan's plan redrawn at most at 5 Hz (at the full UI rate)
 TRAIL_PERIOD_S = 1.0  # the commanded probe path, once a second while a scan runs
-MAX_GAP_S = 0.004  # the most the UI waits between two browsers' updates of one frame
 US_LABEL = "Ultrasound (green: liver mask)"  # the live image (watchers find it by this label)
 
 
@@ -202,15 +201,10 @@ class StudioUI:
                 self.live_md.content = text
                 self._live_shown = text
             self.scan_live.update(plots=plots)
-        everyone = self._all_panels()
-        # Spread the browsers' own panels over half the frame period rather than serving them
-        # in one burst: a burst for 30 of them held the interpreter lock long enough to make
-        # the loop's tick late.
-        gap = min(MAX_GAP_S, 0.5 / (self.governor.rate_hz * max(len(everyone), 1)))
-        for k, panels in enumerate(everyone):
-            if k:
-                time.sleep(gap)
-            try:  # (no atomic block: most frames change nothing in a browser's own panels)
+        # each browser's own panels: most frames change nothing there (no atomic block, no
+        # message); what does change (a take's tick count, a job's progress) is a few bytes
+        for panels in self._all_panels():
+            try:
                 panels.update(snap)
             except Exception:
                 log.exception("panel update failed")

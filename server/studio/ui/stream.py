@@ -57,7 +57,6 @@ class FrameMaker:
         self.window_s = window_s
         self._t: deque[float] = deque()
         self._f: deque[float] = deque()
-        self.frames = 0
         self.new_images = 0  # frames whose image differs from the frame before (viser sends
         # only those: a still probe off the skin shows the same dark fan tick after tick)
         self._last_jpeg = b""
@@ -80,7 +79,6 @@ class FrameMaker:
         """Encode the view and extend the force window with this snapshot."""
         obs = snap.obs
         self.track(snap)
-        self.frames += 1
         jpeg = encode_jpeg(overlay_mask(np.asarray(obs.ultrasound), mask))
         if jpeg != self._last_jpeg:
             self.new_images += 1
