@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import concurrent.futures
+import itertools
 import json
 import struct
 import time
@@ -265,6 +266,8 @@ def test_many_non_rendering_watchers_all_get_frames_while_the_loop_ticks(
             "panels": len(rs.ui._all_panels()),
             "frames_sent": rs.ui.frames_sent,
             "errors": [c.error for c in counts if c.error],
+            "timed": all(len(c.us_times) == c.us_frames for c in counts),
+            "ordered": all(c.us_times == sorted(c.us_times) for c in counts),
         }
         stop.set()
         await asyncio.gather(*tasks, slow)
@@ -284,6 +287,7 @@ def test_many_non_rendering_watchers_all_get_frames_while_the_loop_ticks(
     assert out["panels"] == n + 1, out  # every watcher got its own panels, the slow one too
     assert out["ticks"] >= 20  # the loop kept ticking (4 s at 20 Hz is 80 on an idle machine)
     assert min(out["frames"]) >= 4, out  # every reading watcher kept receiving frames
+    assert out["timed"] and out["ordered"]  # each image's arrival time, for `bench studio`
 
 
 async def _while_sweeping(rs: RunningStudio, T0: np.ndarray, job: Any) -> Any:
@@ -374,3 +378,51 @@ def test_a_replay_shows_its_own_view_and_hides_it_after() -> None:
     assert view.held and image.visible and plot.visible
     view.held = False
     assert not image.visible and not plot.visible
+
+
+def test_frames_are_logged_with_contact_and_whether_their_image_was_new() -> None:
+    from types import SimpleNamespace
+
+    from server.studio.ui.stream import FrameMaker
+
+    dark = np.zeros((64, 48), dtype=np.uint8)
+    tissue = np.random.default_rng(0).integers(0, 255, (64, 48), dtype=np.uint8)
+
+    def snap(tick: int, image: np.ndarray, contact: bool) -> Any:
+        obs = SimpleNamespace(
+            ultrasound=image, t_s=tick / 20, wrench_filtered=np.zeros(6), in_contact=contact
+        )
+        return SimpleNamespace(tick=tick, obs=obs)
+
+    frames = FrameMaker()
+    for tick, (image, contact) in enumerate(
+        [(dark, False), (dark, False), (tissue, True), (tissue, True), (tissue[::-1], True)]
+    ):
+        frames.make(snap(tick, image, contact), None)
+    log = list(frames.log)
+    assert [(c, n) for _, c, n in log] == [
+        (False, True), (False, False), (True, True), (True, False), (True, True)
+    ]  # fmt: skip
+    assert frames.new_images == 3
+    assert all(b[0] >= a[0] for a, b in itertools.pairwise(log))
+
+
+def test_in_contact_rates_count_each_watchers_images_while_the_probe_is_on_the_skin() -> None:
+    from server.cli.bench.studio import in_contact_rates
+
+    # 1 s in the air (the dark fan: one new image), then 1 s on the skin, a new image a frame
+    at = [0.05 * k for k in range(40)]
+    log = [(t, k >= 20, k == 0 or k >= 20) for k, t in enumerate(at)]
+    every = [t + 0.004 for t in at[20:]]  # got each image 4 ms after its frame was made
+    half = every[::2]
+    air_only = [at[0] + 0.004]
+    out = in_contact_rates(log, [every, half, air_only], 0.0, 2.0)
+    assert out["in_contact_s"] == pytest.approx(1.0)
+    assert out["in_contact_fraction"] == pytest.approx(0.5)
+    assert out["ui_frames_in_contact_per_s"] == pytest.approx(20.0)
+    assert out["ui_new_images_in_contact_per_s"] == pytest.approx(20.0)
+    assert out["ultrasound_fps_in_contact_per_client"] == pytest.approx([20.0, 10.0, 0.0])
+    assert out["ultrasound_fps_in_contact_min"] == 0.0
+    # frames outside the window are not counted; a window without contact reports none
+    assert in_contact_rates(log, [every], 0.0, 0.9)["in_contact_s"] == 0.0
+    assert "ultrasound_fps_in_contact_min" not in in_contact_rates(log, [every], 0.0, 0.9)

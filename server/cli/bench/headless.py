@@ -40,6 +40,7 @@ class WatcherCounts:
     bytes: int = 0
     us_frames: int = 0
     us_uuid: str | None = None
+    us_times: list[float] = field(default_factory=list)  # time.monotonic() of each image
     first_frame: asyncio.Event = field(default_factory=asyncio.Event)
     error: str = ""
 
@@ -89,6 +90,7 @@ def count_messages(messages: list[dict[str, Any]], counts: WatcherCounts) -> Non
             and "_data" in (m.get("updates") or {})
         ):
             counts.us_frames += 1
+            counts.us_times.append(time.monotonic())
             counts.first_frame.set()
 
 
@@ -193,8 +195,10 @@ async def run_watchers(
     start = [(c.us_frames, c.bytes) for c in counts]
     fox0 = [c.us_frames for c in fox]
     t0 = time.perf_counter()
+    m0 = time.monotonic()
     await asyncio.sleep(seconds)
     elapsed = time.perf_counter() - t0
+    m1 = time.monotonic()
     end = [(c.us_frames, c.bytes) for c in counts]
     fox_fps = [(c.us_frames - f0) / elapsed for c, f0 in zip(fox, fox0, strict=True)]
     stop.set()
@@ -207,6 +211,11 @@ async def run_watchers(
         "ultrasound_fps_per_client": [round(f, 2) for f in fps],
         "kB_per_s_per_client": [round(k, 1) for k in kbps],
         "frames_per_client": [e[0] - s[0] for s, e in zip(start, end, strict=True)],
+        # when each watcher got each image of the window (time.monotonic(), the clock every
+        # process of this machine shares), so the bench can count them by what the probe did
+        "ultrasound_times_per_client": [
+            [round(t, 4) for t in c.us_times if m0 <= t <= m1] for c in counts
+        ],
         "foxglove_ultrasound_fps_per_client": [round(f, 2) for f in fox_fps],
         "errors": [c.error for c in every if c.error],
     }

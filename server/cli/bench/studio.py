@@ -12,7 +12,11 @@ tissue) and lets N watchers look:
   each counts the ultrasound image updates it receives.
 
 Reports the loop's missed ticks (ticks that finished after their 50 ms slot), tick median/p95,
-the ultrasound frames per second of each watcher and the machine's load average.
+the ultrasound frames per second of each watcher and the machine's load average. With
+`--headless-clients` it also reports the rates while the probe was on the skin
+(`ultrasound_fps_in_contact_*`, `ui_*_in_contact_per_s`, `in_contact_fraction`): off the skin
+the view is the same dark fan frame after frame, which viser sends once, so the whole-window
+count is the UI's frame rate less the share of time a scan spends in the air.
 """
 
 from __future__ import annotations
@@ -373,7 +377,9 @@ def _measure_headless(
         watchers.stdin.flush()
     ui0 = (running.ui.frames_sent, running.ui.frames.new_images)
     rate0 = _ui_rate(running.ui)  # after the watchers joined (building 30 panels is work)
+    m0 = time.monotonic()
     window = _window(studio, drive, seconds, f"{n} headless watchers")
+    m1 = time.monotonic()
     elapsed = window["elapsed"]
     ui_frames = running.ui.frames_sent - ui0[0]
     ui_new = running.ui.frames.new_images - ui0[1]
@@ -383,6 +389,9 @@ def _measure_headless(
         out, _ = watchers.communicate(timeout=60.0)
         result = json.loads(out.strip().splitlines()[-1])
     kbps = result.get("kB_per_s_per_client", [])
+    contact = in_contact_rates(
+        list(running.ui.frames.log), result.get("ultrasound_times_per_client", []), m0, m1
+    )
     fox_fps = result.get("foxglove_ultrasound_fps_per_client", [])
     return {
         **window,
@@ -400,7 +409,51 @@ def _measure_headless(
         "watchers_ready": ready if watchers is not None else 0,
         "kB_per_s_per_client_median": round(float(np.median(kbps)), 1) if kbps else 0.0,
         "watcher_errors": result.get("errors", []),
+        **contact,
     }
+
+
+def in_contact_rates(
+    log: list[tuple[float, bool, bool]], times: list[list[float]], t0: float, t1: float
+) -> dict[str, Any]:
+    """The frame rates while the probe was on the skin.
+
+    Off the skin the view is the same dark fan frame after frame and viser sends it once, so
+    a watcher's count over a whole scan is below the UI's frame rate by the share of time the
+    probe spends in the air. Each frame is shown until the next; an image a watcher got is
+    counted for the last frame made before it arrived.
+
+    Args:
+        log: the UI's frames ``(time.monotonic(), in contact, image new)`` (`FrameMaker.log`).
+        times: for each watcher, when it got each image (the same clock).
+        t0, t1: the measurement window.
+    """
+    frames = [f for f in log if t0 <= f[0] <= t1]
+    if len(frames) < 2:
+        return {"in_contact_s": 0.0}
+    at = np.array([f[0] for f in frames])
+    on = np.array([f[1] for f in frames])
+    new = np.array([f[2] for f in frames])
+    shown = np.diff(np.append(at, t1))  # how long each frame stayed the newest
+    contact_s = float(shown[on].sum())
+    out: dict[str, Any] = {
+        "in_contact_s": round(contact_s, 2),
+        "in_contact_fraction": round(contact_s / max(t1 - at[0], 1e-9), 3),
+    }
+    if contact_s <= 0.0:
+        return out
+    out["ui_frames_in_contact_per_s"] = round(int(on.sum()) / contact_s, 2)
+    out["ui_new_images_in_contact_per_s"] = round(int((on & new).sum()) / contact_s, 2)
+    fps = []
+    for got in times:
+        idx = np.searchsorted(at, np.asarray(got, dtype=float), side="right") - 1
+        idx = idx[idx >= 0]
+        fps.append(int(on[idx].sum()) / contact_s)
+    if fps:
+        out["ultrasound_fps_in_contact_per_client"] = [round(f, 2) for f in fps]
+        out["ultrasound_fps_in_contact_min"] = round(min(fps), 2)
+        out["ultrasound_fps_in_contact_median"] = round(float(np.median(fps)), 2)
+    return out
 
 
 def _window(studio: Any, drive: _Drive, seconds: float, who: str) -> dict[str, Any]:

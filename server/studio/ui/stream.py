@@ -9,6 +9,7 @@ that falls behind gets fewer frames, never a slower loop.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +20,7 @@ from server.studio.ui.us_view import overlay_mask
 
 JPEG_QUALITY = 80
 FORCE_WINDOW_S = 10.0
+FRAME_LOG = 20 * 600  # ten minutes of frames at 20 Hz
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,10 @@ class FrameMaker:
         self.new_images = 0  # frames whose image differs from the frame before (viser sends
         # only those: a still probe off the skin shows the same dark fan tick after tick)
         self._last_jpeg = b""
+        # (monotonic time, probe in contact, image new) of the recent frames: `bench studio`
+        # counts the frames each watcher got while the probe was on the skin (off it, the view
+        # is the same dark fan frame after frame, and viser sends it once)
+        self.log: deque[tuple[float, bool, bool]] = deque(maxlen=FRAME_LOG)
 
     def track(self, snap: Any) -> None:
         """Extend the force window with this snapshot (also while nobody watches, so that a
@@ -80,9 +86,11 @@ class FrameMaker:
         obs = snap.obs
         self.track(snap)
         jpeg = encode_jpeg(overlay_mask(np.asarray(obs.ultrasound), mask))
-        if jpeg != self._last_jpeg:
+        new = jpeg != self._last_jpeg
+        if new:
             self.new_images += 1
             self._last_jpeg = jpeg
+        self.log.append((time.monotonic(), bool(obs.in_contact), new))
         return LiveFrame(
             tick=int(snap.tick),
             us_jpeg=jpeg,
