@@ -65,6 +65,7 @@ class LoopStats:
     missed: int
     tick_ms_median: float
     tick_ms_p95: float
+    tick_ms_max: float = 0.0
 
     @property
     def missed_fraction(self) -> float:
@@ -280,7 +281,11 @@ class SimLoop:
         med = float(np.median(d)) if d.size else 0.0
         p95 = float(np.percentile(d, 95)) if d.size else 0.0
         return LoopStats(
-            ticks=self._ticks, missed=self._missed, tick_ms_median=med, tick_ms_p95=p95
+            ticks=self._ticks,
+            missed=self._missed,
+            tick_ms_median=med,
+            tick_ms_p95=p95,
+            tick_ms_max=float(d.max()) if d.size else 0.0,
         )
 
     def reset_stats(self) -> None:

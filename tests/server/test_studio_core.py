@@ -62,6 +62,7 @@ def test_sim_loop_runs_calls_on_its_own_thread_and_counts_missed_ticks() -> None
         stats = loop.stats()
         assert stats.ticks > 5 and 0 < stats.missed < stats.ticks
         assert stats.tick_ms_p95 > 50.0
+        assert stats.tick_ms_max >= stats.tick_ms_p95 >= stats.tick_ms_median
     finally:
         loop.stop()
     assert not loop.running

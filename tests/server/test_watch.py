@@ -360,6 +360,9 @@ def test_the_ui_rate_drops_while_the_loop_misses_ticks_and_comes_back() -> None:
     missed += 30  # many late ticks: down by ×0.6
     gov.update(t, missed)
     assert gov.rate_hz == pytest.approx(12.0)
+    assert gov.windows == 12 + 1 + 10 + 1  # every window judged (`bench studio --settle`)
+    gov.update(t + 1.0, missed)  # within a window: nothing judged
+    assert gov.windows == 24
     with pytest.raises(ValueError):
         RateGovernor(min_hz=0.0)
     with pytest.raises(ValueError):
@@ -426,3 +429,28 @@ def test_in_contact_rates_count_each_watchers_images_while_the_probe_is_on_the_s
     # frames outside the window are not counted; a window without contact reports none
     assert in_contact_rates(log, [every], 0.0, 0.9)["in_contact_s"] == 0.0
     assert "ultrasound_fps_in_contact_min" not in in_contact_rates(log, [every], 0.0, 0.9)
+
+
+def test_the_studio_reads_every_icon_of_its_panels_once_at_start() -> None:
+    import re
+
+    import viser
+    from viser._icons import svg_from_icon
+
+    from server.studio.ui.app import STUDIO_ICONS, warm_icons
+
+    ui_dir = Path(__file__).resolve().parents[2] / "server" / "studio" / "ui"
+    used = {
+        str(getattr(viser.Icon, name))
+        for path in ui_dir.glob("*.py")
+        for name in re.findall(r"viser\.Icon\.([A-Z0-9_]+)", path.read_text())
+    }
+    assert used and used == set(STUDIO_ICONS)  # an icon added to a panel belongs in the list
+    svg_from_icon.cache_clear()
+    assert warm_icons() == len(STUDIO_ICONS)
+    warmed = svg_from_icon.cache_info()
+    assert warmed.currsize == len(STUDIO_ICONS) and warmed.misses == len(STUDIO_ICONS)
+    for name in STUDIO_ICONS:  # a browser's panels now read none of them from the archive
+        svg_from_icon(name)  # type: ignore[arg-type]
+    after = svg_from_icon.cache_info()
+    assert after.misses == warmed.misses and after.hits == warmed.hits + len(STUDIO_ICONS)

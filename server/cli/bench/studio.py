@@ -95,8 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=30.0,
         metavar="S",
         help="with --headless-clients: after the watchers joined (building their panels makes "
-        "the loop late and the UI rate drop), wait until the UI rate is back at 20 Hz, at most "
-        "S seconds, before measuring (default 30; 0 measures at once); the wait is reported",
+        "the loop late and the UI rate drop), wait until the UI's rate governor has judged a "
+        "window begun after the join and the rate is back at 20 Hz, at most S seconds, before "
+        "measuring (default 30; 0 measures at once); the wait is reported",
     )
     parser.add_argument(
         "--rig",
@@ -241,12 +242,21 @@ class _Drive:
 
 
 def _settle(running: Any, drive: Any, most_s: float) -> float:
-    """Wait (the drive going on) until the UI's rate is back at its maximum, at most `most_s`
-    seconds; returns the seconds waited."""
+    """Wait (the drive going on) until the UI's governor has judged a whole window that began
+    after the watchers joined and the rate is at its maximum, at most `most_s` seconds; returns
+    the seconds waited.
+
+    The rate alone is not enough: the window open while the watchers joined holds the late
+    ticks of their panels' set-up, and judging it cuts the rate inside the measurement (×0.6,
+    then 15 s back up: 18 UI frames/s over 40 s where the loop allows 20).
+    """
     t0 = time.monotonic()
     governor = getattr(running.ui, "governor", None)
-    while governor is not None and time.monotonic() - t0 < most_s:
-        if governor.rate_hz >= governor.max_hz:
+    if governor is None or most_s <= 0.0:
+        return 0.0
+    w0 = governor.windows
+    while time.monotonic() - t0 < most_s:
+        if governor.windows >= w0 + 2 and governor.rate_hz >= governor.max_hz:
             break
         drive.step()
         time.sleep(0.25)
@@ -347,6 +357,8 @@ def _measure_headless(
     drive = _Drive(studio, use_scan, seg_model)
     drive.step()
     watchers = None
+    studio.loop.reset_stats()
+    joined_at = time.perf_counter()
     if n or foxglove_clients:
         url = running.viser_url.replace("http://", "ws://", 1)
         cmd = [sys.executable, "-m", "server.cli.bench.headless", "--url", url]
@@ -370,6 +382,15 @@ def _measure_headless(
             drive.step()
             time.sleep(0.25)
     time.sleep(2.0)
+    # while the watchers connected and their panels were built: how long the loop's longest
+    # tick was (each browser's panels are Python on viser's threads, against the loop's lock)
+    joined = studio.loop.stats()
+    join = {
+        "join_s": round(time.perf_counter() - joined_at, 2),
+        "join_ticks": joined.ticks,
+        "join_missed_ticks": joined.missed,
+        "join_tick_ms_max": round(joined.tick_ms_max, 1),
+    }
     settled = _settle(running, drive, settle_s if watchers is not None else 0.0)
     if watchers is not None:
         assert watchers.stdin is not None
@@ -409,6 +430,7 @@ def _measure_headless(
         "watchers_ready": ready if watchers is not None else 0,
         "kB_per_s_per_client_median": round(float(np.median(kbps)), 1) if kbps else 0.0,
         "watcher_errors": result.get("errors", []),
+        **join,
         **contact,
     }
 

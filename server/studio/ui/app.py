@@ -36,6 +36,29 @@ PLAN_PERIOD_S = 0.2  # the scan's plan redrawn at most at 5 Hz (at the full UI r
 TRAIL_PERIOD_S = 1.0  # the commanded probe path, once a second while a scan runs
 US_LABEL = "Ultrasound (green: liver mask)"  # the live image (watchers find it by this label)
 
+#: Every icon of the studio's panels (a test checks the list against the sources). viser reads
+#: an icon from its archive of ~4000 the first time it is used, ~27 ms of Python that holds the
+#: interpreter lock while it parses the archive's index, and keeps it in a small cache. Read
+#: here once at start: otherwise the first browser's panels cost ~0.6 s of it while the loop
+#: runs, and browsers that join at once (before any of them has filled the cache) each pay it.
+STUDIO_ICONS = (
+    "books", "brain", "broadcast", "chart-line", "check", "hand-finger", "hand-grab",
+    "hand-off", "hand-stop", "home", "player-pause", "player-play", "player-record",
+    "player-stop", "restore", "scissors", "thumb-down", "thumb-up", "trash", "wave-sine", "x",
+)  # fmt: skip
+
+
+def warm_icons(icons: tuple[str, ...] = STUDIO_ICONS) -> int:
+    """Fill viser's icon cache with `icons`; returns how many (0 where this viser has no
+    such cache: then nothing is gained, and nothing is lost)."""
+    try:
+        from viser._icons import svg_from_icon
+    except ImportError:
+        return 0
+    for name in icons:
+        svg_from_icon(name)  # type: ignore[arg-type]
+    return len(icons)
+
 
 class StudioUI:
     """The viser side of the studio.
@@ -53,6 +76,7 @@ class StudioUI:
         self.studio = studio
         self.api_url = api_url.rstrip("/")
         share_broadcast_windows()  # each shared window encoded once for every browser
+        warm_icons()  # before any browser's panels need them
         self.server = viser.ViserServer(
             host=host, port=port, label="LiverScan Studio", verbose=False
         )

@@ -152,6 +152,7 @@ class RateGovernor:
         self.increase_hz = increase_hz
         self.boost = boost
         self.rate_hz = max_hz
+        self.windows = 0  # windows judged so far
         self._t0: float | None = None
         self._missed0 = 0
 
@@ -169,4 +170,5 @@ class RateGovernor:
                 rate = self.rate_hz + self.increase_hz
             self.rate_hz = min(self.max_hz, max(self.min_hz, rate))
             self._t0, self._missed0 = now_s, missed_total
+            self.windows += 1
         return 1.0 / self.rate_hz
