@@ -5,23 +5,16 @@ every watcher still gets every update."""
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import socket
 import time
 from typing import Any
 
 import numpy as np
 import pytest
+from _async_run import run_coro
 
 from server.cli.bench import headless
 from server.studio.ui import fanout
-
-
-def _run(coro: Any) -> Any:
-    """`asyncio.run` on a thread of its own: a browser test's Playwright (sync API) may hold
-    an event loop on the main thread for the rest of the session."""
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        return pool.submit(asyncio.run, coro).result()
 
 
 def _window() -> list[Any]:
@@ -59,7 +52,7 @@ def _produce(producer: Any, window: list[Any]) -> bytes:
         assert len(sock.sent) == 1
         return sock.sent[0]
 
-    return _run(run())
+    return run_coro(run())
 
 
 def test_a_window_is_encoded_byte_for_byte_as_viser_does(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -143,7 +136,7 @@ def test_watchers_of_the_shared_panel_share_its_windows_and_get_every_frame() ->
                 c.us_frames -= s
             return counts
 
-        counts = _run(asyncio.wait_for(watch(), 120))
+        counts = run_coro(asyncio.wait_for(watch(), 120))
         assert not [c.error for c in counts if c.error]
         assert [c.us_frames for c in counts] == [frames] * n  # every watcher, every frame
         cache = fanout.cache_of(server._websock_server._broadcast_buffer)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import concurrent.futures
 import itertools
 import json
 import struct
@@ -19,6 +18,7 @@ import jsonschema
 import numpy as np
 import pytest
 import websockets
+from _async_run import run_coro
 
 from server.cli.bench import headless
 from server.sessions import schema
@@ -38,13 +38,6 @@ def loop() -> Iterator[SimLoop]:
         yield sim
     finally:
         sim.stop()
-
-
-def _run(coro: Any) -> Any:
-    """`asyncio.run` on a thread of its own: a browser test's Playwright (sync API) may hold
-    an event loop on the main thread for the rest of the session."""
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        return pool.submit(asyncio.run, coro).result()
 
 
 async def _connect(url: str, **kw: Any) -> Any:
@@ -86,7 +79,7 @@ def test_foxglove_client_reads_server_info_advertise_and_decodes_messages(
     fox.start()
     try:
         topics = ["/ultrasound/image", "/probe/pose", "/tf", "/wrench/filtered"]
-        out = _run(_session(fox.url, topics, want=3))
+        out = run_coro(_session(fox.url, topics, want=3))
     finally:
         fox.stop()
     assert out["info"]["op"] == "serverInfo" and out["info"]["capabilities"] == []
@@ -146,7 +139,7 @@ def test_unsubscribe_stops_the_stream_and_unknown_ops_get_a_status(loop: SimLoop
     fox = FoxgloveServer(loop, port=0)
     fox.start()
     try:
-        late, status = _run(go(fox.url))
+        late, status = run_coro(go(fox.url))
     finally:
         fox.stop()
     assert late == 0
@@ -166,12 +159,12 @@ def test_foxglove_access_rules(loop: SimLoop) -> None:
                 await _connect(url, **kw)
             return int(info.value.response.status_code)
 
-        assert _run(refused(fox.url)) == 401
-        assert _run(refused(fox.url + "/?token=wrong")) == 401
-        out = _run(_session(fox.url + f"/?token={TOKEN}", ["/probe/pose"], want=1))
+        assert run_coro(refused(fox.url)) == 401
+        assert run_coro(refused(fox.url + "/?token=wrong")) == 401
+        out = run_coro(_session(fox.url + f"/?token={TOKEN}", ["/probe/pose"], want=1))
         assert len(out["got"]["/probe/pose"]) >= 1
         header = {"Authorization": f"Bearer {TOKEN}"}
-        ok = _run(_session_with_headers(fox.url, header))
+        ok = run_coro(_session_with_headers(fox.url, header))
         assert ok["op"] == "serverInfo"
         assert fox.refused == 2
     finally:
@@ -194,7 +187,7 @@ def test_serve_wires_the_foxglove_port_and_refuses_a_taken_one(
     )
     try:
         assert rs.foxglove is not None and rs.foxglove_url == f"ws://127.0.0.1:{rs.foxglove.port}"
-        out = _run(_session(rs.foxglove_url, ["/ultrasound/image"], 2))
+        out = run_coro(_session(rs.foxglove_url, ["/ultrasound/image"], 2))
         assert len(out["got"]["/ultrasound/image"]) >= 2
         with pytest.raises(Unavailable, match="Foxglove"):
             start_studio(
@@ -282,7 +275,7 @@ def test_many_non_rendering_watchers_all_get_frames_while_the_loop_ticks(
     while not rs.studio.latest().obs.in_contact and time.monotonic() < deadline:
         time.sleep(0.1)
     T = np.asarray(rs.studio.latest().obs.T_base_probe, dtype=float).copy()
-    out = _run(asyncio.wait_for(_while_sweeping(rs, T, watch()), 400))
+    out = run_coro(asyncio.wait_for(_while_sweeping(rs, T, watch()), 400))
     assert not out["errors"]
     assert out["panels"] == n + 1, out  # every watcher got its own panels, the slow one too
     assert out["ticks"] >= 20  # the loop kept ticking (4 s at 20 Hz is 80 on an idle machine)
