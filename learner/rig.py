@@ -52,7 +52,7 @@ class RigObservation(Protocol):
 
     @property
     def ultrasound(self) -> np.ndarray:
-        """(256, 256) uint8 B-mode frame (black when not coupled)."""
+        """(256, 256) uint8 B-mode frame (when not coupled: black, or the receiver's noise)."""
         ...
 
     @property

@@ -12,8 +12,9 @@ depth samples, then one scan conversion with maps precomputed once:
 3. echo: per-tissue backscatter times a tissue-fixed complex random field (speckle that moves
    with the anatomy), specular reflection at impedance steps, cumulative two-way transmission
    (attenuation per tissue and reflection losses: shadows behind bone and gas, enhancement behind
-   fluid), reverberation behind gas, PSF blur of the complex echo, envelope, time-gain
-   compensation, log compression;
+   fluid), reverberation behind gas, PSF blur of the complex echo, the receiver's noise (a new
+   band-limited complex field every frame, added after the coupling: an uncoupled line shows
+   only it), envelope, time-gain compensation, log compression;
 4. scan conversion (`cv2.remap`) to a 256 × 256 image.
 
 The ground-truth liver mask is what an annotator outlines: the liver the image shows (within
@@ -23,6 +24,14 @@ an uncoupled line), with the vessels it encloses (a liver region, as in the pape
 Image convention: row 0 is the face centre (the skin), rows increase with depth along z_P;
 columns increase with +x_P (the array direction); square pixels of `UltrasoundSim.mm_per_px`,
 the fan apex lies `radius_m` above row 0 on the centre column. Pixels outside the fan are 0.
+
+Receiver noise: a real scanner's image is never constant, even with the probe in the air: the
+receiver's thermal noise, amplified by the same TGC as the echoes, shows as faint speckle at
+depth that changes from frame to frame (`ProbeConfig.receiver_noise`, 0 for none). Where there
+is tissue it is a fraction of a grey level on average (far below the echoes, visible only in
+deep anechoic regions); off the skin it is the whole image: black down to ~11 cm, a faint
+flicker below. It is drawn from the simulator's seed and the frame's time, so a seed still
+reproduces every frame.
 """
 
 from __future__ import annotations
@@ -60,6 +69,9 @@ class ProbeConfig:
     psf_lateral_lines: float = 0.9  # PSF sigma in lines
     psf_axial_samples: float = 0.8  # PSF sigma in samples
     speckle_cell_m: float = 0.00045
+    # RMS envelope of the receiver's noise before the TGC, relative to the liver's echo (-82 dB;
+    # the TGC's 56 dB at full depth bring it to -26 dB there, at the grey level ~0 of display)
+    receiver_noise: float = 8e-5
 
 
 @dataclass(frozen=True)
@@ -97,6 +109,11 @@ _INTRAHEPATIC[[Tissue.VESSEL, Tissue.FASCIA]] = True
 _VISIBLE_AMPLITUDE = float(10 ** (-VISIBLE_DB / 20))
 
 
+#: Receiver noise fields stored per simulator; each frame shows one of them, shifted.
+NOISE_FIELDS = 8
+_NOISE_STREAM = 0x4E015E  # the noise's own random stream beside the speckle's
+
+
 def _lut(attr: str) -> np.ndarray:
     lut = np.zeros(256, dtype=np.float32)
     for t, a in TISSUE_ACOUSTICS.items():
@@ -123,7 +140,7 @@ def _fill_enclosed(region: np.ndarray, fillable: np.ndarray) -> np.ndarray:
 class UltrasoundFrame:
     """One B-mode frame and its ground truth."""
 
-    image: np.ndarray  # (256, 256) uint8, 0 outside the fan and where not coupled
+    image: np.ndarray  # (256, 256) uint8, 0 outside the fan; uncoupled lines: receiver noise
     liver_mask: np.ndarray  # (256, 256) bool, the visible liver (with its vessels) in the fan
     coupled_fraction: float  # fraction of beam lines with acoustic contact, in [0, 1]
     coupling: np.ndarray = field(repr=False)  # (n_lines,) per-line coupling in [0, 1]
@@ -136,7 +153,8 @@ class UltrasoundSim:
     Args:
         phantom: the phantom to image.
         config: probe and display settings.
-        seed: seed of the tissue-fixed speckle field (same seed → same frames).
+        seed: seed of the tissue-fixed speckle field and of the receiver's noise (same seed
+            and time → same frame).
     """
 
     def __init__(
@@ -194,6 +212,7 @@ class UltrasoundSim:
         self._inv_tgc = (1.0 / self._tgc)[None, :]
         # speckle: a stored tissue-fixed complex Gaussian field on a periodic grid
         rng = np.random.default_rng(seed)
+        self._seed = int(seed) % (1 << 63)
         self._speckle_bits = (7, 7, 6)  # a (128, 128, 64) periodic field: index by bit masks
         n = 1 << sum(self._speckle_bits)
         self._speckle_re = rng.standard_normal(n).astype(np.float32)
@@ -201,6 +220,8 @@ class UltrasoundSim:
         # normalise so that blurred unit-echo speckle has unit RMS envelope
         probe = rng.standard_normal((cfg.n_lines, cfg.n_samples)).astype(np.float32)
         self._blur_gain = float(1.0 / (np.sqrt(2.0) * self._blur(probe).std()))
+        if cfg.receiver_noise > 0:
+            self._build_noise_bank(np.random.default_rng([seed, _NOISE_STREAM]))
         # log compression: echo amplitude 1 (liver) maps to `liver_grey`
         self._top_db = cfg.dynamic_range_db * (1.0 - cfg.liver_grey / 255.0)
         self._build_scan_conversion()
@@ -352,6 +373,39 @@ class UltrasoundSim:
         lab16, _, trans = self._transmission(lab)
         return self._scan_mask(lab16, coupling, trans)
 
+    def _build_noise_bank(self, rng: np.random.Generator) -> None:
+        """`NOISE_FIELDS` band-limited complex noise fields (the receiver's, before the TGC),
+        each stored twice over in both directions so that any cyclic shift of it is a view."""
+        cfg = self.config
+        L, S = cfg.n_lines, cfg.n_samples
+        z = rng.standard_normal((NOISE_FIELDS, 2, L, S), dtype=np.float32)
+        z *= np.float32(cfg.receiver_noise * self._blur_gain)
+        for f in z.reshape(-1, L, S):  # blurred periodically: the middle of 3 × 3 copies
+            f[...] = self._blur(np.tile(f, (3, 3)))[L : 2 * L, S : 2 * S]
+        self._noise_bank = np.tile(z, (1, 1, 2, 2))  # (K, 2, 2L, 2S)
+
+    def _receiver_noise(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The receiver's complex noise (L, S) of the frame at time `t_s`: one stored field,
+        cyclically shifted, picked by the seed and the time (the same frame for the same time,
+        another for every other), so that a frame costs no fresh draw of L·S normals."""
+        cfg = self.config
+        L, S = cfg.n_lines, cfg.n_samples
+        key = round(float(t_s) * 1e4) % (1 << 63)
+        k, dl, ds = np.random.default_rng([self._seed, _NOISE_STREAM, key]).integers(
+            (NOISE_FIELDS, L, S)
+        )
+        field = self._noise_bank[k, :, dl : dl + L, ds : ds + S]
+        return field[0], field[1]
+
+    def _display(self, env: np.ndarray) -> np.ndarray:
+        """Log compression of an envelope (L, S) after the TGC to grey levels (in place)."""
+        cfg = self.config
+        np.maximum(env, 1e-6, out=env)
+        db = np.log10(env)
+        db *= np.float32(20.0 * 255.0 / cfg.dynamic_range_db)
+        db += np.float32(255.0 * (1.0 - self._top_db / cfg.dynamic_range_db))
+        return np.clip(db, 0, 255).astype(np.uint8)
+
     def frame(self, T_base_probe: np.ndarray, *, t_s: float = 0.0) -> UltrasoundFrame:
         """Image the phantom with the probe at `T_base_probe` at time `t_s`.
 
@@ -363,9 +417,16 @@ class UltrasoundSim:
         coupling, lab_or_none, tissue = self._polar_labels(T_base_probe, t_s)
         n_px = cfg.image_px
         if lab_or_none is None or tissue is None:
-            zeros = np.zeros((n_px, n_px), dtype=np.uint8)
-            polar0 = np.zeros((L, S), dtype=np.uint8)
-            return UltrasoundFrame(zeros, zeros.astype(bool), 0.0, coupling, polar0)
+            none = np.zeros((n_px, n_px), dtype=bool)
+            if cfg.receiver_noise <= 0:
+                black = np.zeros((n_px, n_px), dtype=np.uint8)
+                return UltrasoundFrame(black, none, 0.0, coupling, np.zeros((L, S), np.uint8))
+            # no line coupled: the image is the receiver's noise alone
+            env: np.ndarray = cv2.magnitude(*self._receiver_noise(t_s))
+            env *= self._tgc[None, :]
+            polar = self._display(env)
+            image = cv2.remap(polar, self._map1, self._map2, cv2.INTER_LINEAR, borderValue=0)
+            return UltrasoundFrame(image, none, 0.0, coupling, polar)
         lab16, pair, trans = self._transmission(lab_or_none)
         tx, ty, tz = tissue
         # tissue-fixed speckle: a stored complex Gaussian field at the tissue coordinates
@@ -390,14 +451,23 @@ class UltrasoundSim:
         amp *= self._blur_gain
         c_re = amp * g_re + spec * self._blur_gain
         c_im = amp * g_im
-        env: np.ndarray = cv2.magnitude(self._blur(c_re), self._blur(c_im)).astype(np.float32)
-        env *= self._tgc[None, :]
-        env *= (coupling**2).astype(np.float32)[:, None]
-        np.maximum(env, 1e-6, out=env)
-        db = np.log10(env)
-        db *= np.float32(20.0 * 255.0 / cfg.dynamic_range_db)
-        db += np.float32(255.0 * (1.0 - self._top_db / cfg.dynamic_range_db))
-        polar = np.clip(db, 0, 255).astype(np.uint8)
+        e_re = self._blur(c_re)
+        e_im = self._blur(c_im)
+        if cfg.receiver_noise > 0:
+            # the receiver's noise adds to the coupled echo (an uncoupled line shows it alone)
+            c2 = (coupling**2).astype(np.float32)[:, None]
+            n_re, n_im = self._receiver_noise(t_s)
+            e_re *= c2
+            e_im *= c2
+            e_re += n_re
+            e_im += n_im
+            env = np.asarray(cv2.magnitude(e_re, e_im), dtype=np.float32)
+            env *= self._tgc[None, :]
+        else:
+            env = cv2.magnitude(e_re, e_im).astype(np.float32)
+            env *= self._tgc[None, :]
+            env *= (coupling**2).astype(np.float32)[:, None]
+        polar = self._display(env)
         image = cv2.remap(polar, self._map1, self._map2, cv2.INTER_LINEAR, borderValue=0)
         mask = self._scan_mask(lab16, coupling, trans)
         return UltrasoundFrame(image, mask, float(np.mean(coupling)), coupling, polar)

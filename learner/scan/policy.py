@@ -505,6 +505,10 @@ class ScanPolicy:
         segmented at once. `image_tick` says which tick's frame the result belongs to.
         """
         frame = np.array(obs.ultrasound, copy=True)
+        if not obs.in_contact:
+            # off the skin no beam line is coupled: the frame holds only the receiver's noise
+            # (`sim.ultrasound`), there is nothing to segment
+            frame[...] = 0
         if self.config.image_latency_ticks == 0:
             self.image_tick = self.tick
             return self._segment_frame(frame)

@@ -17,7 +17,11 @@ FLAGS = {"frames": "--frames", "dataset name": "--name"}
 def run(args: argparse.Namespace) -> int:
     with flag_hints(FLAGS):
         config = SegDatasetConfig(
-            frames=args.frames, seed=args.seed, name=args.name, overwrite=args.overwrite
+            frames=args.frames,
+            seed=args.seed,
+            name=args.name,
+            overwrite=args.overwrite,
+            receiver_noise=not args.no_receiver_noise,
         )
     with TqdmProgress("seg-dataset", disable=args.quiet) as bar:
         report = build_seg_dataset(args.data, config, progress=bar)
@@ -39,5 +43,11 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
         help="dataset name under <data>/datasets/seg/ (default: default)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    p.add_argument(
+        "--no-receiver-noise",
+        action="store_true",
+        help="frames without the receiver's noise, as the simulator made them before "
+        "2026-12-22 (the data the shipped network was trained on)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

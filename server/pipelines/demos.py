@@ -337,7 +337,10 @@ def _image_states(a: SessionArrays, segmenter: Any) -> np.ndarray:
     from learner.image_state import image_state
 
     assert a.ultrasound is not None
-    masks = segmenter.predict_many(a.ultrasound)  # batched: the same masks, faster per frame
+    frames = a.ultrasound.copy()
+    # off the skin only the receiver's noise shows: nothing to segment, as in the scan
+    frames[~np.asarray(a.in_contact, dtype=bool)] = 0
+    masks = segmenter.predict_many(frames)  # batched: the same masks, faster per frame
     return np.stack([image_state(mask) for mask in masks])
 
 

@@ -4,7 +4,7 @@ Probe poses are sampled the way the scans visit them (Sec. 2.1, 3.2): along the 
 up the midline from the navel, around the left-lobe standard plane where the demos end, at
 several contact depths (forces) including partial coupling, over placements A, B and random
 ones, patient scales and breathing phases; plus frames caudal of the liver (no liver) and with
-the probe lifted off the skin (no coupling: a black frame). The frames go to
+the probe lifted off the skin (no coupling: only the receiver's noise, no liver). The frames go to
 `<data>/datasets/seg/<name>/` (see `learner.seg.data`), written aside and moved in place when
 complete, so a cancelled or failed build leaves the previous dataset (or none) as it was.
 """
@@ -25,7 +25,7 @@ from server.errors import BadArgument, Conflict
 from server.pipelines.progress import CancelToken, Progress, check
 from sim.anatomy import STANDARD_PLANE_TILT_DEG, STANDARD_PLANE_X_M, STANDARD_PLANE_Y_M
 from sim.phantom import Phantom
-from sim.ultrasound import UltrasoundSim
+from sim.ultrasound import ProbeConfig, UltrasoundSim
 
 # Fractions of the frame kinds; what is left over is the S1 search path.
 KINDS: dict[str, float] = {"demo_region": 0.40, "no_liver": 0.10, "no_coupling": 0.05}
@@ -96,6 +96,7 @@ def generate(
     *,
     frames: int,
     seed: int,
+    receiver_noise: bool = True,
     progress: Progress | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, int]:
@@ -112,7 +113,8 @@ def generate(
         check(cancel)
         if i % FRAMES_PER_PHANTOM == 0 or sim is None or ph is None:
             ph, placement = _phantom(rng)
-            sim = UltrasoundSim(ph, seed=int(rng.integers(2**31)))
+            probe = None if receiver_noise else ProbeConfig(receiver_noise=0.0)
+            sim = UltrasoundSim(ph, config=probe, seed=int(rng.integers(2**31)))
         T, kind = sample_pose(ph, rng)
         t_s = float(rng.uniform(0.0, ph.breathing_period_s))
         f = sim.frame(T, t_s=t_s)
@@ -138,6 +140,8 @@ class SegDatasetConfig:
     Attributes:
         frames: number of frames.
         seed: seed of poses, phantoms and speckle.
+        receiver_noise: frames with the receiver's noise (`sim.ultrasound`); False: without
+            it, as the simulator made them before 2026-12-22 (the shipped network's data).
         name: dataset name under `<data>/datasets/seg/` (or a folder).
         overwrite: replace a dataset already there.
 
@@ -149,6 +153,7 @@ class SegDatasetConfig:
     seed: int = 0
     name: str = "default"
     overwrite: bool = False
+    receiver_noise: bool = True
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -198,10 +203,16 @@ def build_seg_dataset(
                 "frames": config.frames,
                 "frames_per_phantom": FRAMES_PER_PHANTOM,
                 "kinds": KINDS,
+                "receiver_noise": config.receiver_noise,
             },
         )
         counts = generate(
-            writer, frames=config.frames, seed=config.seed, progress=progress, cancel=cancel
+            writer,
+            frames=config.frames,
+            seed=config.seed,
+            receiver_noise=config.receiver_noise,
+            progress=progress,
+            cancel=cancel,
         )
         writer.close()
         _move_in(part, target)

@@ -181,7 +181,9 @@ def pack_shipped(
 
     Args:
         model_folder: A `liverscan train seg` model folder.
-        check_data: The `SegData` of `liverscan seg-dataset --frames 32 --seed 0`.
+        check_data: The `SegData` of `liverscan seg-dataset --frames 32 --seed 0` (the
+            command goes into `recipe_check["dataset"]`; the shipped network's says
+            `--no-receiver-noise`, since its data were made before the simulator had it).
         dest: The asset folder.
         recipe: The training options the check uses (default: the model's own, `train`; for a
             fine-tuned model, those of its first, from-scratch stage).

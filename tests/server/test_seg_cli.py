@@ -45,6 +45,23 @@ def test_seg_dataset_writes_simulated_frames(data_root):
     assert np.array_equal(data.masks.any(axis=(1, 2)), data.extra["has_liver"])
 
 
+def test_seg_dataset_without_receiver_noise_leaves_uncoupled_frames_black(tmp_path):
+    argv = ["seg-dataset", "--frames", "24", "--seed", "1", "--quiet"]
+    assert main([*argv, "--data", str(tmp_path / "quiet"), "--no-receiver-noise"]) == 0
+    assert main([*argv, "--data", str(tmp_path / "noisy")]) == 0
+    quiet = load_dataset(tmp_path / "quiet" / "datasets" / "seg" / "default")
+    noisy = load_dataset(tmp_path / "noisy" / "datasets" / "seg" / "default")
+    assert quiet.meta["receiver_noise"] is False and noisy.meta["receiver_noise"] is True
+    uncoupled = quiet.extra["coupled"] == 0
+    assert uncoupled.any() and (~uncoupled).any()
+    assert not quiet.images[uncoupled].any()  # black without the noise...
+    assert all(im.any() for im in noisy.images[uncoupled])  # ...its faint speckle with it
+    # the same poses and masks either way; coupled frames differ by a fraction of a grey level
+    assert np.array_equal(quiet.masks, noisy.masks)
+    diff = np.abs(quiet.images.astype(int) - noisy.images.astype(int))[~uncoupled]
+    assert 0 < diff.mean() < 1.0
+
+
 def test_seg_dataset_refuses_to_overwrite(data_root, capsys):
     assert main(["seg-dataset", "--data", str(data_root), "--frames", "2", "--quiet"]) == 2
     assert "already holds a dataset" in capsys.readouterr().err

@@ -31,10 +31,12 @@ pytestmark = pytest.mark.usefixtures("torch_threads")  # tests/conftest.py
 
 @pytest.fixture(scope="module")
 def check_root(tmp_path_factory: pytest.TempPathFactory) -> DataRoot:
-    """The card's check dataset: `seg-dataset --frames 32 --seed 0`."""
+    """The card's check dataset, made by the command its model.json names."""
     path = tmp_path_factory.mktemp("check")
-    args = ["seg-dataset", "--data", str(path), "--frames", "32", "--seed", "0", "--quiet"]
-    assert main(args) == 0
+    command = json.loads((ASSET / "model.json").read_text())["recipe_check"]["dataset"]
+    args = command.split()[1:]  # without "liverscan"
+    assert args[0] == "seg-dataset"
+    assert main([*args, "--data", str(path), "--quiet"]) == 0
     return DataRoot(path)
 
 
@@ -130,7 +132,8 @@ def test_the_cards_recipe_reproduces_its_training_losses(check_root: DataRoot):
     seeded dataset give the losses the card quotes, falling."""
     meta = json.loads((ASSET / "model.json").read_text())
     check = meta["recipe_check"]
-    assert check["dataset"] == "liverscan seg-dataset --frames 32 --seed 0"
+    # the shipped network was trained on frames without the receiver's noise (before 2026-12-22)
+    assert check["dataset"] == "liverscan seg-dataset --frames 32 --seed 0 --no-receiver-noise"
     losses = recipe_losses(
         check["train"], dataset_frames(check_root, "default"), epochs=check["epochs"]
     )

@@ -406,7 +406,8 @@ def test_frames_are_logged_with_contact_and_whether_their_image_was_new() -> Non
 def test_in_contact_rates_count_each_watchers_images_while_the_probe_is_on_the_skin() -> None:
     from server.cli.bench.studio import in_contact_rates
 
-    # 1 s in the air (the dark fan: one new image), then 1 s on the skin, a new image a frame
+    # 1 s in the air with a view that repeats (`--rig fake`, or no receiver noise: one new
+    # image), then 1 s on the skin, a new image a frame
     at = [0.05 * k for k in range(40)]
     log = [(t, k >= 20, k == 0 or k >= 20) for k, t in enumerate(at)]
     every = [t + 0.004 for t in at[20:]]  # got each image 4 ms after its frame was made

@@ -191,7 +191,8 @@ def test_ultrasound_is_wired_and_couples_when_pressed():
         assert r.ultrasound_enabled
         assert r.phantom._anatomy is not None  # loaded with the rig, not in the first contact tick
         lifted = r.observe()
-        assert lifted.coupled_fraction == 0.0 and lifted.ultrasound.max() == 0
+        assert lifted.coupled_fraction == 0.0 and not lifted.in_contact
+        assert lifted.ultrasound[:128].max() == 0  # no echo: at most the receiver's deep noise
         r.command_pose(r.phantom.standard_plane_base())
         r.set_admittance(True)
         for _ in range(80):

@@ -10,7 +10,7 @@ import pytest
 from sim.anatomy import Tissue
 from sim.errors import SimError
 from sim.phantom import Phantom
-from sim.ultrasound import UltrasoundSim, _fill_enclosed
+from sim.ultrasound import ProbeConfig, UltrasoundSim, _fill_enclosed
 
 
 @pytest.fixture(scope="module")
@@ -23,11 +23,33 @@ def us(phantom: Phantom) -> UltrasoundSim:
     return UltrasoundSim(phantom, seed=3)
 
 
-def test_no_contact_gives_a_black_frame(phantom: Phantom, us: UltrasoundSim) -> None:
+def test_no_contact_shows_only_the_receivers_noise(phantom: Phantom, us: UltrasoundSim) -> None:
     T = phantom.standard_plane_base(indentation_m=-0.02)  # 2 cm above the skin
-    f = us.frame(T)
+    f = us.frame(T, t_s=1.0)
     assert f.image.shape == (256, 256) and f.image.dtype == np.uint8
-    assert f.image.max() == 0 and not f.liver_mask.any() and f.coupled_fraction == 0.0
+    assert not f.liver_mask.any() and f.coupled_fraction == 0.0
+    # no echo: the upper half is black; the deepest samples show the receiver's noise,
+    # amplified by the TGC, faint and sparse
+    assert f.image[:128].max() == 0
+    deep = f.image[-80:]
+    assert 0 < (deep > 0).mean() < 0.3 and deep.max() < 80
+    # a new noise frame at every time, the same one at the same time
+    g = us.frame(T, t_s=1.05)
+    assert not np.array_equal(f.image, g.image)
+    assert np.array_equal(f.image, us.frame(T, t_s=1.0).image)
+    # without receiver noise the frame is black
+    quiet = UltrasoundSim(phantom, config=ProbeConfig(receiver_noise=0.0), seed=3).frame(T)
+    assert quiet.image.max() == 0
+
+
+def test_receiver_noise_barely_changes_a_coupled_frame(phantom: Phantom, us: UltrasoundSim) -> None:
+    T = phantom.standard_plane_base()
+    quiet = UltrasoundSim(phantom, config=ProbeConfig(receiver_noise=0.0), seed=3).frame(T)
+    a, b = us.frame(T, t_s=0.0), us.frame(T, t_s=0.05)
+    assert np.array_equal(a.liver_mask, quiet.liver_mask)  # the truth does not see the noise
+    diff = np.abs(a.image.astype(int) - quiet.image.astype(int))
+    assert 0 < diff.mean() < 1.0  # a fraction of a grey level on average
+    assert not np.array_equal(a.image, b.image)  # frame to frame, even with the probe still
 
 
 def test_low_force_couples_only_the_centre_lines(phantom: Phantom, us: UltrasoundSim) -> None:
@@ -38,8 +60,10 @@ def test_low_force_couples_only_the_centre_lines(phantom: Phantom, us: Ultrasoun
     assert full.coupled_fraction > 0.95
     n = len(light.coupling)
     assert light.coupling[n // 2] == 1.0 and light.coupling[0] == 0.0 == light.coupling[-1]
-    # the uncoupled edge lines are black, the centre is imaged
-    assert light.polar[0].max() == 0 and light.polar[n // 2].mean() > 20
+    # the uncoupled edge lines show no echo (the receiver's noise only, in the deepest part),
+    # the centre is imaged
+    assert light.polar[0, :150].max() == 0 and light.polar[n // 2].mean() > 20
+    assert light.polar[0].mean() < 2
     assert (light.image > 0).sum() < 0.8 * (full.image > 0).sum()
 
 
@@ -182,7 +206,10 @@ def test_breathing_moves_the_liver_in_the_image() -> None:
     cx_rest = (rest.liver_mask.sum(0) * cols).sum() / rest.liver_mask.sum()
     cx_insp = (insp.liver_mask.sum(0) * cols).sum() / insp.liver_mask.sum()
     assert cx_insp < cx_rest - 3  # moves caudally: towards -x_P, the left of the image
-    assert np.array_equal(sim.frame(T, t_s=4.0).image, rest.image)
+    # one period later the same tissue (and mask), under another frame of receiver noise
+    again = sim.frame(T, t_s=4.0)
+    assert np.array_equal(again.liver_mask, rest.liver_mask)
+    assert np.abs(again.image.astype(int) - rest.image.astype(int)).mean() < 1.0
 
 
 def test_same_seed_same_frames(phantom: Phantom) -> None:
@@ -223,7 +250,8 @@ def test_us_snapshot_command_writes_the_pngs(tmp_path: Path) -> None:
         assert f"{n}.png" in names
     import cv2
 
-    black = cv2.imread(str(out / "no_contact.png"), cv2.IMREAD_GRAYSCALE)
+    air = cv2.imread(str(out / "no_contact.png"), cv2.IMREAD_GRAYSCALE)
     plane = cv2.imread(str(out / "standard_plane.png"), cv2.IMREAD_GRAYSCALE)
-    assert black is not None and plane is not None
-    assert black.shape == (256, 256) and black.max() == 0 and plane.max() > 100
+    assert air is not None and plane is not None
+    assert air.shape == (256, 256) and air[:128].max() == 0 and air.mean() < 1
+    assert plane.max() > 100

@@ -14,9 +14,10 @@ tissue) and lets N watchers look:
 Reports the loop's missed ticks (ticks that finished after their 50 ms slot), tick median/p95,
 the ultrasound frames per second of each watcher and the machine's load average. With
 `--headless-clients` it also reports the rates while the probe was on the skin
-(`ultrasound_fps_in_contact_*`, `ui_*_in_contact_per_s`, `in_contact_fraction`): off the skin
-the view is the same dark fan frame after frame, which viser sends once, so the whole-window
-count is the UI's frame rate less the share of time a scan spends in the air.
+(`ultrasound_fps_in_contact_*`, `ui_*_in_contact_per_s`, `in_contact_fraction`). viser does not
+resend an image equal to the one before; the simulator's frames all differ (each has its own draw
+of the receiver's noise, also off the skin), but with `--rig fake` or a simulator without that
+noise the view off the skin repeats, and the whole-window count falls below the in-contact one.
 """
 
 from __future__ import annotations
@@ -422,7 +423,7 @@ def _measure_headless(
         "fps": list(result["ultrasound_fps_per_client"]),
         "ui_frames_per_s": round(ui_frames / elapsed, 2),
         # of those, frames whose image changed: the most a watcher can count (viser does not
-        # send an image equal to the one before, e.g. the dark fan while the probe is lifted)
+        # send an image equal to the one before)
         "ui_new_images_per_s": round(ui_new / elapsed, 2),
         "settle_s": settled,
         "ui_rate_hz_at_start": rate0,
@@ -440,10 +441,10 @@ def in_contact_rates(
 ) -> dict[str, Any]:
     """The frame rates while the probe was on the skin.
 
-    Off the skin the view is the same dark fan frame after frame and viser sends it once, so
-    a watcher's count over a whole scan is below the UI's frame rate by the share of time the
-    probe spends in the air. Each frame is shown until the next; an image a watcher got is
-    counted for the last frame made before it arrived.
+    Where the view off the skin repeats (a rig or simulator without receiver noise), viser
+    sends it once, and a watcher's count over a whole scan is below the UI's frame rate by the
+    share of time the probe spends in the air; in contact it is not. Each frame is shown until
+    the next; an image a watcher got is counted for the last frame made before it arrived.
 
     Args:
         log: the UI's frames ``(time.monotonic(), in contact, image new)`` (`FrameMaker.log`).

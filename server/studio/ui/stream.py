@@ -60,11 +60,11 @@ class FrameMaker:
         self._t: deque[float] = deque()
         self._f: deque[float] = deque()
         self.new_images = 0  # frames whose image differs from the frame before (viser sends
-        # only those: a still probe off the skin shows the same dark fan tick after tick)
+        # only those; every B-mode frame carries a new draw of the receiver's noise, so only
+        # a simulator without it, or a rig without imaging, repeats them)
         self._last_jpeg = b""
         # (monotonic time, probe in contact, image new) of the recent frames: `bench studio`
-        # counts the frames each watcher got while the probe was on the skin (off it, the view
-        # is the same dark fan frame after frame, and viser sends it once)
+        # also counts the frames each watcher got while the probe was on the skin
         self.log: deque[tuple[float, bool, bool]] = deque(maxlen=FRAME_LOG)
 
     def track(self, snap: Any) -> None:
