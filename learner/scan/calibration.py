@@ -61,6 +61,11 @@ def detect_markers(rgb: np.ndarray, *, dictionary: int = ARUCO_DICTIONARY) -> di
     gray = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    # Each cell's bit is read from 8×8 pixels of the marker warped flat, not OpenCV's 4×4: a
+    # landmark on the phantom's flank, seen edge-on (2 px per cell across), decodes then
+    # (placement -0.151, 0.273, -8.7°: the right nipple was never found). Only the decoding
+    # changes: a marker found either way has the same corners, at the same cost.
+    params.perspectiveRemovePixelPerCell = 8
     detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
     corners, ids, _ = detector.detectMarkers(gray)
     found: dict[int, FloatArray] = {}

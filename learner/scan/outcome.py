@@ -102,6 +102,8 @@ class ScanResult:
             stop; None if the arm never moved.
         enbip_step_s: wall time of each enBIP step (for Table 3's per-step time).
         retracted: whether the probe ended off the skin.
+        switch_fallback: S1 never met Eq. (1) on its path and S2 started at the path's best
+            waypoint (`ScanConfig.e_fallback`).
     """
 
     outcome: Outcome
@@ -114,6 +116,7 @@ class ScanResult:
     T_base_probe_final: np.ndarray | None
     enbip_step_s: tuple[float, ...] = ()
     retracted: bool = True
+    switch_fallback: bool = False
 
     @property
     def completed(self) -> bool:

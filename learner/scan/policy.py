@@ -69,6 +69,14 @@ class ScanConfig:
             liver ≈ 0.02 away from the demos' first frames (c_y and θ, from the different tissue
             compression), so 0.025 left no margin: measured minima along the path were
             0.018–0.024 and some scans never switched. 0.04 is about two waypoints (2 mm) early.
+        e_fallback: when the search path ends without meeting Eq. (1) (the paper's scan fails
+            there), but its best waypoint came within this of ξ_r, the probe goes back along
+            the path to that waypoint and S2 starts there (Eq. (1) met on the way back starts
+            it at once). At a phantom placed 4 cm across, 5 cm down and −11° from A the path
+            crosses the liver at another angle: its best waypoint was 0.045 from ξ_r with the
+            simulator's masks and every such scan ended `path_end_without_switch`. 0.08 is
+            twice e_c; a path that never shows the liver stays ≈ 0.5 away. 0: never go back.
+            Scans that meet Eq. (1) on the way out are not changed by it.
         omega: diagonal of Ω (paper: identity).
         force_n: desired contact force F_d of the admittance controller (paper: 14 N). The
             rig regulates it (`sim.admittance`); at the S1 → S2 switch the policy asks a rig
@@ -139,6 +147,7 @@ class ScanConfig:
 
     strategy: Strategy = Strategy.A
     e_c: float = 0.04
+    e_fallback: float = 0.08
     omega: tuple[float, ...] | None = None
     force_n: float = 14.0
     force_ceiling_n: float = 25.0
@@ -171,6 +180,8 @@ class ScanConfig:
     image_latency_ticks: int = 1
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.e_fallback) and self.e_fallback >= 0.0):
+            raise ValueError(f"e_fallback must be finite and >= 0, got {self.e_fallback!r}")
         if self.image_latency_ticks not in (0, 1):
             raise ValueError(
                 f"image_latency_ticks must be 0 or 1, got {self.image_latency_ticks!r}"
@@ -309,6 +320,10 @@ class ScanPolicy:
         self.waypoint = -1
         self.stage_switch_tick = -1
         self.switch_waypoint = -1
+        self.switch_fallback = False  # S2 started at the best waypoint after the path's end
+        self._best_e = math.inf  # S1's best image-state error on the way out, and where
+        self._best_m = -1
+        self._going_back = False  # S1 goes back to `_best_m` (e_fallback)
         self._outcome: Outcome | None = None
         self._message = ""
         self._stop_request: str | None = None
@@ -547,9 +562,20 @@ class ScanPolicy:
         omega = None if cfg.omega is None else np.asarray(cfg.omega, dtype=float)
         switch, e = switch_condition(xi, self.model.xi_r, e_c=cfg.e_c, omega=omega)
         m = self.waypoint
+        fallback = False
+        if not self._going_back:
+            if e < self._best_e:
+                self._best_e, self._best_m = e, m
+        elif m == self._best_m and not switch:
+            if not e <= cfg.e_fallback:  # NaN too
+                raise self._no_switch(
+                    f"; back at its best waypoint {m} e = {e:.3f} > {cfg.e_fallback}"
+                )
+            switch = fallback = True
         if switch:
             self.stage_switch_tick = self.tick
             self.switch_waypoint = m
+            self.switch_fallback = fallback
             assert self.landmarks is not None and self._T_body_probe is not None
             self.imitation = Imitation(
                 self.model,
@@ -589,16 +615,31 @@ class ScanPolicy:
                 waypoint=m,
                 mask=mask,
                 image_tick=self.image_tick,
-                message=f"Eq. (1) met at waypoint {m}",
+                message=(
+                    f"Eq. (1) not met on the path: S2 starts at its best waypoint {m} "
+                    f"(e = {e:.3f} ≤ {cfg.e_fallback})"
+                    if fallback
+                    else f"Eq. (1) met at waypoint {m}"
+                ),
             )
-        if m + 1 >= len(self.path):
-            raise _Stop(
-                Outcome.NO_SWITCH,
-                f"end of the search path ({len(self.path)} waypoints) without meeting Eq. (1) "
-                f"(last e = {e:.3f} > {cfg.e_c})",
+        message = ""
+        if not self._going_back and m + 1 >= len(self.path):
+            if not (0.0 < cfg.e_fallback and self._best_e <= cfg.e_fallback):
+                raise self._no_switch(
+                    f" (last e = {e:.3f} > {cfg.e_c}; best {self._best_e:.3f} at "
+                    f"waypoint {self._best_m})"
+                )
+            self._going_back = True
+        if self._going_back:  # back along the path, one waypoint per tick
+            nxt = max(m - 1, self._best_m)
+            message = (
+                f"Eq. (1) not met on the path: back to its best waypoint {self._best_m} "
+                f"(e = {self._best_e:.3f})"
             )
-        self.waypoint = m + 1
-        cmd = self._command(obs, self.path.T_base_probe[m + 1], check_box=True)
+        else:
+            nxt = m + 1
+        self.waypoint = nxt
+        cmd = self._command(obs, self.path.T_base_probe[nxt], check_box=True)
         return self._report(
             obs,
             force,
@@ -608,6 +649,15 @@ class ScanPolicy:
             command=cmd,
             mask=mask,
             image_tick=self.image_tick,
+            message=message,
+        )
+
+    def _no_switch(self, detail: str) -> _Stop:
+        """S1's end without the switch: the path's length, then `detail`."""
+        assert self.path is not None
+        return _Stop(
+            Outcome.NO_SWITCH,
+            f"end of the search path ({len(self.path)} waypoints) without meeting Eq. (1)" + detail,
         )
 
     def _s2(self, obs: RigObservation, force: float) -> TickReport:
@@ -737,6 +787,7 @@ class ScanPolicy:
             ticks=self.tick + 1,
             stage_switch_tick=self.stage_switch_tick,
             switch_waypoint=self.switch_waypoint,
+            switch_fallback=self.switch_fallback,
             inference_steps=run.n_steps if run is not None else 0,
             final_phase=self._last_phase,
             T_base_probe_final=self._final_pose,

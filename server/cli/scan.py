@@ -44,13 +44,22 @@ def register(sub: Any, parents: list[argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=int, default=0, help="seeds every noise source of the run")
     add_method_option(p)
     add_admittance_option(p)
+    p.add_argument(
+        "--s1-fallback",
+        type=float,
+        default=None,
+        metavar="E",
+        help="when S1's search path ends without meeting Eq. (1), go back to its best waypoint "
+        "if its image-state error was at most E (default 0.08); 0 fails there, as the paper's "
+        "Algorithm 1",
+    )
     p.add_argument("--recalibrate", action="store_true", help="re-run the hand-eye calibration")
     p.add_argument("--no-record", action="store_true", help="do not record the scan as a session")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.set_defaults(func=_run)
 
 
-SCAN_FLAGS = {**SCAN_SETTING_FLAGS, "strategy": "--strategy"}
+SCAN_FLAGS = {**SCAN_SETTING_FLAGS, "strategy": "--strategy", "S1 fallback": "--s1-fallback"}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -70,6 +79,7 @@ def _run(args: argparse.Namespace) -> int:
             seg_model=args.seg_model,
             admittance=args.admittance,
             method=args.method,
+            e_fallback=args.s1_fallback,
         )
     if config.record:
         salvage_sessions(args.data)

@@ -110,6 +110,9 @@ class ScanRunConfig:
         policy: scan parameters (default: the paper's, with `strategy`).
         method: the S2 policy: `enbip` (the paper's) or a baseline fitted on the model's demos,
             `promp`, `dmp`, `gmr` or `replay` (`server.pipelines.baselines`).
+        e_fallback: S1's way back to its best waypoint when the search path ends without
+            meeting Eq. (1) (`learner.scan.ScanConfig.e_fallback`); None keeps the policy's
+            (0.08), 0 is the paper's Algorithm 1 (the scan fails there).
 
     Raises:
         BadArgument: an option out of range, naming it.
@@ -129,6 +132,7 @@ class ScanRunConfig:
     admittance: str = "ours"
     policy: ScanConfig | None = field(default=None, compare=False)
     method: str = "enbip"
+    e_fallback: float | None = None
 
     def __post_init__(self) -> None:
         from server.pipelines.baselines import check_method
@@ -152,6 +156,10 @@ class ScanRunConfig:
             raise BadArgument(f"seed must lie in [0, 2^31), got {self.seed}")
         if self.seg_threads < 1:
             raise BadArgument(f"segmentation threads must be at least 1, got {self.seg_threads}")
+        if self.e_fallback is not None and not (
+            math.isfinite(self.e_fallback) and 0.0 <= self.e_fallback <= 1.0
+        ):
+            raise BadArgument(f"S1 fallback must lie in [0, 1], got {self.e_fallback}")
         if self.admittance not in ADMITTANCE_CHOICES:
             raise BadArgument(
                 f"force controller must be one of {', '.join(ADMITTANCE_CHOICES)}, "
@@ -168,7 +176,10 @@ class ScanRunConfig:
         """The policy's parameters, with this run's strategy."""
         strategy = Strategy(self.strategy)
         cfg = self.policy or ScanConfig(strategy=strategy, clear_view_position_m=CLEAR_VIEW_M)
-        return cfg if cfg.strategy is strategy else replace(cfg, strategy=strategy)
+        fallback = cfg.e_fallback if self.e_fallback is None else self.e_fallback
+        if cfg.strategy is strategy and cfg.e_fallback == fallback:
+            return cfg
+        return replace(cfg, strategy=strategy, e_fallback=fallback)
 
 
 def check_placement(placement: str) -> None:

@@ -347,6 +347,9 @@ class ScanReport:
     phase_error_mean: float = math.nan
     phase_error_final: float = math.nan
     method: str = "enbip"  # the S2 policy (`server.pipelines.baselines.METHODS`)
+    # S1 never met Eq. (1) on its path and S2 started at the path's best waypoint
+    # (`ScanConfig.e_fallback`)
+    switch_fallback: bool = False
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -710,6 +713,7 @@ def _interrupted_result(policy: ScanPolicy, obs: RigObservation) -> ScanResult:
         ticks=policy.tick,
         stage_switch_tick=policy.stage_switch_tick,
         switch_waypoint=policy.switch_waypoint,
+        switch_fallback=policy.switch_fallback,
         inference_steps=im.run.n_steps if im is not None else 0,
         final_phase=im.run.phase if im is not None else math.nan,
         T_base_probe_final=np.asarray(obs.T_base_probe, dtype=float).copy(),
@@ -861,6 +865,7 @@ def _report(
         seg_model=seg_model,
         stage_switch_tick=result.stage_switch_tick,
         switch_waypoint=result.switch_waypoint,
+        switch_fallback=result.switch_fallback,
         inference_steps=result.inference_steps,
         final_phase=result.final_phase,
         final_position_m=pos,

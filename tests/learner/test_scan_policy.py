@@ -400,3 +400,84 @@ def test_a_segmentation_error_in_the_pipeline_stops_the_scan(model) -> None:
     assert result.outcome is Outcome.ERROR
     assert "segmentation network crashed" in result.message
     _assert_retracted(rig)
+
+
+class _NoisyAirRig(FakeRig):
+    """Off the skin its frames hold bright receiver noise (as the simulator's show faint noise
+    at depth), which the toy segmenter would call liver."""
+
+    def _make_obs(self):
+        obs = super()._make_obs()
+        if not obs.in_contact:
+            obs.ultrasound = self.rng.integers(0, 256, (256, 256), dtype=np.uint8)
+        return obs
+
+
+def test_frames_taken_off_the_skin_are_not_segmented(model) -> None:
+    seen: list[bool] = []
+    off: list[np.ndarray] = []
+
+    def seg(frame):
+        seen.append(bool(np.any(frame)))
+        return segment(frame)
+
+    def hook(rig, policy, report):
+        if report.stage is Stage.S1 and report.waypoint == 3:
+            rig.skin_drop_m = 0.012  # S1 loses contact for a few ticks; the admittance presses
+        if report.mask is not None and not rig.observe().in_contact:
+            off.append(report.mask)
+
+    result, _ = _run(model, _NoisyAirRig(seed=7), hook=hook, seg=seg)
+    assert off  # S1 went on (and computed ξ) off the skin
+    assert result.outcome is Outcome.COMPLETED, result.message
+    assert seen and all(seen)  # the segmenter only ever got frames taken on the skin
+    assert not any(m.any() for m in off)
+
+
+def test_a_path_that_never_meets_eq1_goes_back_to_its_best_waypoint(model) -> None:
+    # e_c so tight that no waypoint meets Eq. (1): the paper's scan would fail at the path's end
+    result, reports = _run(model, FakeRig(seed=1), config=ScanConfig(e_c=1e-9))
+    assert result.outcome is Outcome.COMPLETED, result.message
+    assert result.switch_fallback and result.final_phase >= 0.98
+    s1 = [r for r in reports if r.stage is Stage.S1]
+    n = max(r.waypoint for r in s1) + 1
+    assert [r.waypoint for r in s1[:n]] == list(range(n))  # the whole path out, first
+    best = int(np.argmin([r.xi_error for r in s1[:n]]))
+    assert best < n - 5  # the liver was seen mid-path, not at its end
+    back = s1[n:]
+    assert [r.waypoint for r in back] == list(range(n - 2, best - 1, -1))
+    assert all("back to its best waypoint" in r.message for r in s1[n - 1 : -1])
+    switch = back[-1]
+    assert result.switch_waypoint == switch.waypoint == best
+    assert result.stage_switch_tick == switch.tick
+    assert switch.xi_error <= ScanConfig().e_fallback
+    assert "S2 starts at its best waypoint" in switch.message
+    assert any(r.stage is Stage.S2 for r in reports)
+
+
+def test_without_the_fallback_the_path_end_fails_as_in_the_paper(model) -> None:
+    rig = FakeRig(seed=1)
+    result, reports = _run(model, rig, config=ScanConfig(e_c=1e-9, e_fallback=0.0))
+    assert result.outcome is Outcome.NO_SWITCH and not result.switch_fallback
+    assert "best" in result.message and result.switch_waypoint == -1
+    assert not any("back to" in r.message for r in reports)
+    _assert_retracted(rig)
+    # a best waypoint farther from ξ_r than the fallback allows: no way back either
+    result, reports = _run(model, FakeRig(seed=1), config=ScanConfig(e_c=1e-9, e_fallback=1e-6))
+    assert result.outcome is Outcome.NO_SWITCH
+    assert not any("back to" in r.message for r in reports)
+    with pytest.raises(ValueError, match="e_fallback"):
+        ScanConfig(e_fallback=-0.1)
+
+
+def test_the_fallback_changes_nothing_in_a_scan_that_meets_eq1(model) -> None:
+    runs = [
+        _run(model, FakeRig(seed=3), config=ScanConfig(e_fallback=f), seed=3) for f in (0.0, 0.08)
+    ]
+    (a, ra), (b, rb) = runs
+    assert a.outcome is b.outcome is Outcome.COMPLETED and not b.switch_fallback
+    assert a.switch_waypoint == b.switch_waypoint and len(ra) == len(rb)
+    for x, y in zip(ra, rb, strict=True):
+        assert (x.command is None) == (y.command is None)
+        if x.command is not None:
+            np.testing.assert_array_equal(x.command, y.command)

@@ -33,6 +33,8 @@ ROOT = Path(__file__).resolve().parents[2]
         ({"breathing_period_s": 0.5}, r"breathing period must be at least 1 s, got 0.5"),
         ({"seed": -1}, r"seed must lie in"),
         ({"seg_threads": 0}, r"segmentation threads must be at least 1"),
+        ({"e_fallback": -0.1}, r"S1 fallback must lie in \[0, 1\], got -0.1"),
+        ({"e_fallback": math.inf}, r"S1 fallback must lie in"),
     ],
 )
 def test_scan_config_names_its_bad_setting(options: dict[str, Any], match: str) -> None:
@@ -44,6 +46,16 @@ def test_scan_config_names_its_bad_setting(options: dict[str, Any], match: str) 
 def test_scan_config_normalises_the_strategy() -> None:
     config = ScanRunConfig(strategy="c")
     assert config.strategy == "C" and config.scan_config().strategy.value == "C"
+
+
+def test_scan_config_sets_s1s_fallback_or_keeps_the_policys() -> None:
+    from learner.scan import ScanConfig
+
+    assert ScanRunConfig().scan_config().e_fallback == ScanConfig().e_fallback > 0
+    paper = ScanRunConfig(strategy="B", e_fallback=0.0).scan_config()
+    assert paper.e_fallback == 0.0 and paper.strategy.value == "B"
+    own = ScanRunConfig(policy=ScanConfig(e_c=0.002), e_fallback=0.05).scan_config()
+    assert (own.e_fallback, own.e_c) == (0.05, 0.002)  # the rest of a given policy is kept
 
 
 @pytest.mark.parametrize(
@@ -103,6 +115,7 @@ def test_scan_errors_are_members_of_the_error_tree() -> None:
         (["scan", "--placement=nowhere"], "unknown phantom placement 'nowhere'", "--placement"),
         (["evaluate", "scan", "--placement", "1,2"], "unknown phantom placement", "--placement"),
         (["scan", "--breathing", "-2"], "breathing amplitude", "--breathing"),
+        (["scan", "--s1-fallback", "2"], "S1 fallback must lie in [0, 1]", "--s1-fallback"),
         (["evaluate", "scan", "--runs", "0"], "runs must be at least 1, got 0", "--runs"),
         (["evaluate", "scan", "--strategies", "A,X"], "strategies must be", "--strategies"),
         (["evaluate", "seg", "--folds", "1"], "folds must be at least 2", "--folds"),

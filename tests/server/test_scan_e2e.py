@@ -61,7 +61,7 @@ def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
     assert report.retracted and report.stage_switch_tick > 0 and report.inference_steps > 50
     assert report.plane_error_mm < 3.0 and report.plane_error_deg < 3.0
     # both parts of success, and the phase knows where the probe is
-    assert report.phase_done and report.plane_reached
+    assert report.phase_done and report.plane_reached and not report.switch_fallback
     assert report.phase_error_mean < 0.03 and report.phase_error_final < 0.03
     assert abs(report.force_steady_mean_n - 14.0) < 1.0 and report.force_max_n < 25.0
     json.dumps(out)  # finite or None everywhere
@@ -77,6 +77,35 @@ def test_full_scan_succeeds_and_is_recorded(data, placement) -> None:
         topics = [c.topic for _, c, _ in make_reader(fh).iter_messages()]
     assert topics.count("/camera/rgb") == 1 and topics.count("/camera/depth") == 1
     assert session.landmarks_base is not None and session.T_base_camera is not None
+
+
+@pytest.mark.slow
+def test_a_path_that_never_meets_eq1_scans_from_its_best_waypoint(data) -> None:
+    # With the default library the phantom 5 cm down the bed and turned by -12° makes the
+    # search path cross the liver at another angle, never within e_c of ξ_r (README); this
+    # library's model still meets Eq. (1) there, so e_c is made too tight to be met.
+    kw: dict = {"placement": "-0.07,0.25,-12", "seed": 5, "seg_model": "truth", "record": False}
+    tight = ScanConfig(clear_view_position_m=CLEAR_VIEW_M, e_c=0.002)
+    report = run_scan(data, ScanRunConfig(**kw, policy=tight))
+    out = report.to_json()
+    assert report.success and out["switch_fallback"] is True, out
+    assert report.phase_done and report.plane_reached and report.plane_error_mm < 3.0
+    report = run_scan(data, ScanRunConfig(**kw, policy=tight, e_fallback=0.0))  # --s1-fallback 0
+    assert report.outcome == "path_end_without_switch" and not report.success
+    assert report.retracted and report.inference_steps == 0
+
+
+def test_a_landmark_seen_edge_on_at_the_phantoms_flank_is_still_found() -> None:
+    # At this placement the right nipple's marker turns onto the phantom's flank, ~2 px per
+    # cell across: OpenCV's default 4 px per cell never decoded it (`markers_not_found` for
+    # every seed); the navel and the left nipple are in plain view.
+    from learner.scan.calibration import detect_markers
+
+    with SimRig("-0.151,0.273,-8.7", seed=3) as rig:
+        found = detect_markers(np.asarray(rig.rgbd().rgb))
+    assert sorted(found) == [0, 1, 2]
+    width = np.ptp(found[2][:, 0]) / np.ptp(found[0][:, 0])
+    assert width < 0.6  # it is seen edge-on: narrower than the navel's marker
 
 
 @pytest.mark.slow
