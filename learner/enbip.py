@@ -250,6 +250,7 @@ class EnBIP:
         min_members: int = 0,
         weight_gain: float = 1.0,
         update: UpdateName | None = None,
+        velocity_reversion: float = 0.0,
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
@@ -288,6 +289,11 @@ class EnBIP:
             min_members: run at least this many members, the ones beyond the (chosen) demos
                 drawn from the demos' diagonal prior (0: one member per demo, the paper's;
                 ``PRIOR_MEMBERS`` fills a few-demo ensemble to 50, see NOTATION.md).
+            velocity_reversion: each step first moves every member's φ̇ this fraction of the
+                way back to its own demo's 1/T_i (a mean-reverting velocity in Eq. (4); 0, the
+                paper's and the default, keeps it constant). An ablation only: it helps
+                leave-one-out on the recorded demos and hurts the synthetic problem
+                (NOTATION.md, "A mean-reverting phase velocity").
         """
         if filter not in ("paper", "robust"):
             raise EnBIPError(f"filter must be 'paper' or 'robust', got {filter!r}")
@@ -315,6 +321,7 @@ class EnBIP:
             min_members=min_members,
             weight_gain=weight_gain,
             update=update,
+            velocity_reversion=velocity_reversion,
         )
 
     # -- persistence ------------------------------------------------------------------------

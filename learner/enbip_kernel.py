@@ -13,7 +13,8 @@ Layout of the packed arrays (all float64, C order):
   weights basis-major (``w`` of basis b and dimension d in column ``2 + b·D + d``), so that
   ``h(x_i) = Σ_b Φ_b(φ_i) w_b`` is B contiguous axpys of length D;
 * ``Z (N, 2 + D)``: standard normals: process noise (2) then observation perturbation (D);
-* ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major)]``;
+* ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major), φ̇⁰ (N)]``, φ̇⁰ the members'
+  initial phase velocities (what ``reversion`` pulls φ̇ back to);
 * ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), ΔXT (N·L), Φ (B),
   gain (L), h (D), y_pre (D)]``.
 """
@@ -94,6 +95,7 @@ def enkf_step(
     lookahead: float,
     weight_gain: float = 1.0,
     deterministic: bool = False,
+    reversion: float = 0.0,
 ) -> tuple[float, float, int]:  # pragma: no cover - compiled
     """One step in place on ``XT``; returns ``(φ̄, mean φ̇, info)``.
 
@@ -108,6 +110,8 @@ def enkf_step(
         deterministic: the deterministic update (DEnKF, Sakov & Oke 2008) instead of the
             perturbed observations of Eq. (6): member i's innovation is ``y - h̄ - HA_i/2``
             (the mean gets the full update, the anomalies half of it, no sampling noise).
+        reversion: before the propagation each member's φ̇ moves this fraction of the way back
+            to its initial value φ̇⁰ (0: the paper's constant velocity).
 
     Returns:
         ``(φ̄, φ̇̄, info)``: info 0 on success, 1 if S is not positive definite, 2 if an observed
@@ -144,8 +148,12 @@ def enkf_step(
     o += D
     ypre = work[o : o + D]
 
-    # Eq. (4): constant velocity plus process noise; phase reflected at 0.
+    v0 = const[2 * D + 4 : 2 * D + 4 + N]
+    # Eq. (4): constant velocity (or pulled back toward φ̇⁰) plus process noise; phase
+    # reflected at 0.
     for i in range(N):
+        if reversion != 0.0:
+            XT[i, 1] += reversion * (v0[i] - XT[i, 1])
         z0 = Z[i, 0]
         z1 = Z[i, 1]
         p = XT[i, 0] + XT[i, 1] + z0 * q00 + z1 * q10

@@ -83,6 +83,7 @@ class EnBIPRun:
         min_members: int = 0,
         weight_gain: float = 1.0,
         update: UpdateName = "stochastic",
+        velocity_reversion: float = 0.0,
     ) -> None:
         D, B, N_all = model.n_dims, model.n_basis, model.n_demos
         fit = model._fit
@@ -103,9 +104,12 @@ class EnBIPRun:
             ("unobserved_noise", unobserved_noise),
             ("phase_spread_floor", phase_spread_floor),
             ("weight_gain", weight_gain),
+            ("velocity_reversion", velocity_reversion),
         ):
             if not math.isfinite(value) or (name != "phase_mean" and value < 0.0):
                 raise EnBIPError(f"{name} must be a finite number >= 0, got {value}")
+        if velocity_reversion > 1.0:
+            raise EnBIPError(f"velocity_reversion must lie in [0, 1], got {velocity_reversion}")
         if noise_scale <= 0 or unobserved_noise <= 0:
             raise EnBIPError("noise_scale and unobserved_noise must be > 0")
         if phase_lookahead is not None and not math.isfinite(phase_lookahead):
@@ -136,6 +140,7 @@ class EnBIPRun:
         self._spread_floor = float(phase_spread_floor)
         self._weight_gain = float(weight_gain)
         self._deterministic = update == "deterministic"
+        self._reversion = float(velocity_reversion)
         self._n_steps = 0
         self.N, self.D, self.B, self.L = N, D, B, L
 
@@ -162,7 +167,10 @@ class EnBIPRun:
         self._zi = NOISE_BLOCK
         # Buffers of the compiled step.
         self._maskf = mask.astype(float)
-        self._const = np.concatenate([self._sqrtR, (N - 1) * self._R, self._LqT.reshape(-1)])
+        self._v0 = XT[:, 1].copy()  # the members' own phase velocities (velocity_reversion)
+        self._const = np.concatenate(
+            [self._sqrtR, (N - 1) * self._R, self._LqT.reshape(-1), self._v0]
+        )
         self._work = np.zeros(work_size(N, D, B))
         self._ypre = self._work[-D:]
         self._kappa = 0.5 / ((B - 1) * self._basis.sigma) ** 2
@@ -247,6 +255,7 @@ class EnBIPRun:
                 self._lookahead,
                 self._weight_gain,
                 self._deterministic,
+                self._reversion,
             )
             if info == 2:
                 raise EnBIPError("observation contains NaN or inf in an observed dimension")
@@ -296,7 +305,9 @@ class EnBIPRun:
         """Eqs. (4)–(13) transcribed with an explicit Kalman gain (for tests)."""
         N, D, B = self.N, self.D, self.B
         X = self._XT.T  # (L, N) view; columns are members
-        # Eq. (4)
+        # Eq. (4), φ̇ first pulled back toward its initial value (0: the paper's)
+        if self._reversion != 0.0:
+            X[1] += self._reversion * (self._v0 - X[1])
         X[0] += X[1]
         X[:2] += (Z[:, :2] @ self._LqT).T
         X[0] = np.abs(X[0])

@@ -1,5 +1,7 @@
 """The phase accuracy benchmark, the paper filter kept for the ablation."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -51,6 +53,31 @@ def test_deterministic_fast_step_equals_the_reference() -> None:
         np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-8, atol=1e-10)
     with pytest.raises(EnBIPError, match="update must be"):
         model.start(update="square-root")  # type: ignore[arg-type]
+
+
+def test_a_mean_reverting_velocity_pulls_each_member_back_to_its_own_speed() -> None:
+    task = SyntheticTask.create(np.random.default_rng(11))
+    model = EnBIP.fit(task.warped_demos(np.random.default_rng(12), 20, 200, 260))
+    y, _ = task.warped_demo(np.random.default_rng(13), 200)
+    kw = {"velocity_reversion": 0.05, "process_noise": 1e-9}
+    fast = model.start(rng=np.random.default_rng(2), **kw)  # type: ignore[arg-type]
+    ref = model.start(rng=np.random.default_rng(2), method="reference", **kw)  # type: ignore[arg-type]
+    by_hand = model.start(rng=np.random.default_rng(2), process_noise=1e-9)
+    plain = model.start(rng=np.random.default_rng(2), process_noise=1e-9)
+    v0 = by_hand.ensemble[1].copy()  # the members' own 1/T_i
+    apart = 0.0
+    for obs in y:
+        a, b, c = fast.step(obs), ref.step(obs), by_hand.step(obs)
+        assert a.phase == pytest.approx(b.phase, abs=1e-10)
+        np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-8, atol=1e-10)
+        # the same as the constant-velocity filter with φ̇ pulled back by hand after each step
+        assert a.phase == pytest.approx(c.phase, abs=1e-10)
+        by_hand._XT[:, 1] += 0.05 * (v0 - by_hand._XT[:, 1])
+        apart = max(apart, abs(a.phase - plain.step(obs).phase))
+    assert apart > 1e-3  # and not the constant-velocity filter itself
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(EnBIPError, match="velocity_reversion"):
+            model.start(velocity_reversion=bad)
 
 
 def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:

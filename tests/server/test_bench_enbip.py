@@ -9,7 +9,14 @@ def test_bench_enbip_accuracy_reports_every_filter(tmp_path, capsys) -> None:  #
     args = ["bench", "enbip", "--accuracy", "--problems", "1", "--filter-seeds", "1", "--json"]
     assert main([*args, "--data", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
-    for name in ("paper", "robust", "robust_stochastic", "robust_scan", "robust_prior"):
+    for name in (
+        "paper",
+        "robust",
+        "robust_stochastic",
+        "robust_scan",
+        "robust_prior",
+        "robust_reverting",
+    ):
         assert 0.0 < out[f"synthetic_{name}_phase_mae"] < 0.1
         assert out[f"synthetic_{name}_runs"] == 8
     assert out["synthetic_robust_phase_mae"] < out["synthetic_paper_phase_mae"]

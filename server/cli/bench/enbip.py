@@ -99,15 +99,21 @@ def _run(
     return wall, cpu, estimates
 
 
+#: `EnBIP.start(velocity_reversion=...)` of the ablation's mean-reverting phase velocity: the
+#: best of 0.005–0.2 on leave-one-out (NOTATION.md).
+ABLATION_VELOCITY_REVERSION = 0.01
+
 #: The ablation: the paper's filter, the robust one, the robust one with the paper's perturbed
 #: observations instead of the deterministic update, the robust one with the scan's damped weight
-#: update (`ScanConfig.weight_gain`), and the robust one with prior members.
+#: update (`ScanConfig.weight_gain`), the robust one with prior members, and the robust one with
+#: a mean-reverting phase velocity (not adopted).
 FILTERS: dict[str, dict[str, Any]] = {
     "paper": {"filter": "paper"},
     "robust": {"filter": "robust"},
     "robust_stochastic": {"filter": "robust", "update": "stochastic"},
     "robust_scan": {"filter": "robust", "weight_gain": ScanConfig().weight_gain},
     "robust_prior": {"filter": "robust", "min_members": PRIOR_MEMBERS},
+    "robust_reverting": {"filter": "robust", "velocity_reversion": ABLATION_VELOCITY_REVERSION},
 }
 
 
