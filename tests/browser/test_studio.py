@@ -66,6 +66,37 @@ def _drag_gizmo_along_x(page: Any, client: Any, T: np.ndarray) -> bool:
     return True
 
 
+_PLOT_DATA_JS = """(title) => {
+  const charts = ((window.__viserTestpoints || {}).uplots) || {};
+  for (const {chart} of Object.values(charts)) {
+    const head = chart.root.querySelector(".u-title");
+    if (head === null || !head.textContent.includes(title)) continue;
+    const cols = chart.data.map((c) => Array.from(c));
+    return {n: cols[0].length, t_last: cols[0][cols[0].length - 1],
+            maxima: cols.slice(1).map((c) => Math.max(...c))};
+  }
+  return null;
+}"""
+
+
+def _plot_data(page: Any, title: str) -> dict[str, Any] | None:
+    """What the browser's uPlot chart of that title holds (viser's own test hook): its number
+    of points, its last x and each series' maximum; None while it is not drawn."""
+    return page.evaluate(_PLOT_DATA_JS, title)  # type: ignore[no-any-return]
+
+
+def _plot_until(page: Any, title: str, ok: Any, timeout_s: float, what: str) -> dict[str, Any]:
+    """Poll the browser's chart until `ok(data)`; the last data seen is in the error."""
+    deadline = time.time() + timeout_s
+    data = None
+    while time.time() < deadline:
+        data = _plot_data(page, title)
+        if data is not None and ok(data):
+            return data
+        page.wait_for_timeout(500)
+    raise AssertionError(f"timed out waiting for {what}; the browser's plot holds {data}")
+
+
 def _moved_along_x(studio: Any, T: np.ndarray) -> bool:
     try:
         _wait(
@@ -232,15 +263,22 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
     assert studio.mode == "scan"
     _shot(page, "scan_s1")
-    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=60_000)  # the stage line
     live_tab = page.get_by_role("tab", name="Live")
     phase_tab = page.get_by_role("tab", name="Phase")  # the Live panel's plots
+    title = "Phase, phase velocity, and progress"
     phase_tab.click(force=True)
-    plot = page.locator(".uplot", has_text="Phase, phase velocity, and progress")
-    before = _element_shot(plot)
-    page.wait_for_timeout(2000)
-    after = _element_shot(plot)
-    assert before != after  # the phase plot moves on during S2
+    plot = page.locator(".uplot", has_text=title)
+    s1_plot = _element_shot(plot)
+    s1 = _plot_until(page, title, lambda d: d["n"] >= 2, 30.0, "the phase plot")
+    live_tab.click(force=True)  # the stage line is in the Live tab, under the force plot
+    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=60_000)
+    phase_tab.click(force=True)
+    # S2's phase reaches the browser's plot. S2 lasts about 15 s; a browser on a loaded
+    # machine (CI's other worker and Chromium's software render share two cores) can fall
+    # that far behind, and viser then sends only the latest data: the plot may first show S2
+    # with the scan already over, so this asks what it shows, not that it moved while polled.
+    s2 = _plot_until(page, title, lambda d: d["maxima"][0] > 0.2, 60.0, "S2's phase in the plot")
+    assert s2["n"] > s1["n"] and s2["t_last"] > s1["t_last"]
     live_tab.click(force=True)
     assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None
     client = running.ui.server.get_clients()[page.client_id]
@@ -253,6 +291,15 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     status = studio.scans.status()
     record = studio.scans.get(status["id"])
     report = record["report"]
+    # the plot ends with the scan's last tick and its last phase, and is drawn: not as in S1
+    last_t = float(studio.scans.history[-1]["t_s"])
+    phase_tab.click(force=True)
+    end = _plot_until(
+        page, title, lambda d: abs(d["t_last"] - last_t) < 1e-3, 60.0, "the scan's last tick"
+    )
+    assert end["maxima"][0] == pytest.approx(report["final_phase"], abs=0.02)
+    assert _element_shot(plot) != s1_plot
+    live_tab.click(force=True)
     assert report["model"] == scan_ready and report["seg_model"] == "truth"
     assert report["stage_switch_tick"] > 0 and report["inference_steps"] > 0  # S1 then S2
     page.get_by_text(f"Outcome: {record['outcome']}").first.wait_for(timeout=10_000)

@@ -48,3 +48,41 @@ def test_the_plot_columns_are_built_once_per_tick_for_every_browser() -> None:
     second = shared.get(history)
     assert second is not first and second[1][1][-1] == 0.0 and len(second[1][0]) == 6
     assert SharedPlots().get(deque([history[0]])) is None  # one tick: nothing to plot yet
+
+
+def test_the_plots_end_with_the_scans_last_tick_after_it_finishes() -> None:
+    """The UI draws the plots at 10 Hz while a scan runs; the ticks after its last draw are
+    drawn once the scan has finished, so the plot ends where the scan did."""
+    from collections import deque
+    from contextlib import nullcontext
+    from types import SimpleNamespace
+
+    from server.studio.ui.scan import ScanLive
+
+    class Gui:  # the two calls ScanLive makes of viser's GUI API; handles keep what is set
+        def add_markdown(self, content: str) -> SimpleNamespace:
+            return SimpleNamespace(content=content)
+
+        def add_uplot(self, data: tuple, series: tuple, **_: object) -> SimpleNamespace:
+            return SimpleNamespace(data=data, series=series)
+
+    history: deque = deque(
+        {"t_s": 0.05 * k, "stage": "s2", "phase": 0.1 * k, "xi_error": 0.0} for k in range(4)
+    )
+    status = {"state": "running", "live": {"stage": "s2"}, "options": {"method": "enbip"}}
+    studio = SimpleNamespace(scans=SimpleNamespace(history=history, status=lambda: status))
+    live = ScanLive(studio, Gui(), nullcontext())
+    live.update(plots=True)
+    assert live.phase_plot.data[0][-1] == np.float32(0.15)
+    history.append({"t_s": 0.2, "stage": "s2", "phase": 0.4, "xi_error": 0.0})  # the last tick
+    status.update(state="finished", outcome="completed")
+    live.update(plots=False)  # a frame without plots: only the stage line
+    assert live.stage_md.content == "**Stage:** finished — completed"
+    assert live.phase_plot.data[0][-1] == np.float32(0.15)
+    live.update(plots=True)
+    t, phase = live.phase_plot.data[:2]
+    assert t[-1] == np.float32(0.2) and phase[-1] == np.float32(0.4)
+    status.update(state="idle")
+    history.clear()
+    live.update(plots=True)  # no scan: the last one's plots stay
+    assert live.phase_plot.data[0][-1] == np.float32(0.2)

@@ -83,17 +83,24 @@ class SharedPlots:
     def get(
         self, history: Any
     ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]] | None:
-        """(phase plot columns, image-state error columns) of a scan history, None if short."""
+        """(phase plot columns, image-state error columns) of a scan history, None if short.
+
+        Asked at 10 Hz, also after the scan has ended: the history (which the sim thread
+        appends to meanwhile) is copied only when its length or its last tick has changed."""
+        try:
+            key = (id(history), len(history), float(history[-1].get("t_s", 0.0)))
+        except IndexError:  # empty: no scan yet, or a new one cleared it
+            return None
+        if key == self._key:
+            return self._value
         hist = list(history)
         if len(hist) < 2:
             return None
-        key = (id(history), len(hist), float(hist[-1].get("t_s", 0.0)))
-        if key != self._key or self._value is None:
-            phase = tuple(c.astype(np.float32) for c in phase_plot_data(hist))
-            t = np.array([h["t_s"] for h in hist], dtype=np.float32)
-            err = np.array([_nan(h.get("xi_error")) for h in hist])
-            self._value = (phase, (t, np.nan_to_num(err).astype(np.float32)))
-            self._key = key
+        phase = tuple(c.astype(np.float32) for c in phase_plot_data(hist))
+        t = np.array([h["t_s"] for h in hist], dtype=np.float32)
+        err = np.array([_nan(h.get("xi_error")) for h in hist])
+        self._value = (phase, (t, np.nan_to_num(err).astype(np.float32)))
+        self._key = key  # a tick appended meanwhile changes the next key: built again then
         return self._value
 
 
@@ -165,8 +172,8 @@ class ScanLive:
         if text != self._last_stage:
             self.stage_md.content = text
             self._last_stage = text
-        if plots and status.get("state") == "running":
-            self._plot()
+        if plots and status.get("state") in ("running", "finished"):
+            self._plot()  # once more after the end: the plots end with the scan's last tick
 
     def _plot(self) -> None:
         got = self.plots.get(self.studio.scans.history)
