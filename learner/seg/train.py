@@ -95,6 +95,19 @@ def has_echo(images: np.ndarray) -> np.ndarray:
     return np.asarray(images.reshape(len(images), -1).max(axis=1) > 0)
 
 
+def trainable(data: SegData) -> np.ndarray:
+    """(N,) bool: the frames `fit` learns from. Those with any echo and, where the dataset
+    records it (`extra["coupled"]`, the fraction of coupled beam lines, as `liverscan
+    seg-dataset` writes it), at least one coupled line: with the simulator's receiver noise an
+    uncoupled frame is not black but faint noise at depth on a black fan, nearly constant,
+    and the scan never segments one (it blanks frames taken off the skin)."""
+    keep = has_echo(data.images)
+    coupled = data.extra.get("coupled")
+    if coupled is not None:
+        keep &= np.asarray(coupled, dtype=float) > 0
+    return keep
+
+
 def _to_tensor(images: np.ndarray) -> torch.Tensor:
     # channels-last: several times faster for these thin convolutions and max-pools on a CPU
     x = torch.from_numpy(np.ascontiguousarray(images)).to(torch.float32).div_(255.0)[:, None]
@@ -214,10 +227,15 @@ def fit(
     # Frames without any echo (probe off the skin) are all-constant inputs: every GroupNorm and
     # LayerNorm then has zero variance and multiplies the gradient by 1/sqrt(eps) ≈ 316, which
     # overflows float32 after a dozen layers. They carry nothing to learn; inference answers
-    # them with an empty mask without running the network (`has_echo`).
-    train = train.subset(np.flatnonzero(has_echo(train.images)))
+    # them with an empty mask without running the network (`has_echo`). Uncoupled frames that
+    # show only the receiver's noise are nearly as constant (UltraLight VM-UNet's gradient on
+    # them at initialisation: 10-30x a tissue frame's, as on a constant frame) and are left
+    # out too (`trainable`).
+    train = train.subset(np.flatnonzero(trainable(train)))
     if len(train) == 0:
-        raise LearnerError("every training frame is black (no acoustic coupling); nothing to learn")
+        raise LearnerError(
+            "no training frame shows an echo (no acoustic coupling); nothing to learn"
+        )
     y_all = train.masks
     for epoch in range(start, config.epochs):
         if bad >= config.patience:

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from learner.errors import LearnerError
-from learner.seg.data import synthetic_frames
+from learner.seg.data import SegData, synthetic_frames
 from learner.seg.infer import build_model
-from learner.seg.train import TrainConfig, evaluate, fit, has_echo, split_indices
+from learner.seg.train import TrainConfig, evaluate, fit, has_echo, split_indices, trainable
 
 CONFIG = TrainConfig(arch="uvmunet", epochs=6, batch_size=4, lr=3e-3, patience=6, seed=0)
 
@@ -107,3 +107,31 @@ def test_on_batch_sees_every_step_and_its_exception_stops_training(frames):
     n = -(-int(has_echo(train.images).sum()) // config.batch_size)
     assert n >= 2 and calls == [(0, b, n) for b in range(n)] + [(1, 0, n)]
     assert epochs == [0]  # stopped within the second epoch, after its first step
+
+
+def test_uncoupled_frames_showing_only_receiver_noise_are_not_trained_on(frames):
+    """A dataset that records its coupling (`seg-dataset`'s `coupled`): an uncoupled frame
+    holds only the receiver's faint noise, not black, and is left out like a black one."""
+    train, val, _ = frames
+    rng = np.random.default_rng(3)
+    images = train.images[:12].copy()
+    uncoupled = np.zeros(12, dtype=bool)
+    uncoupled[[1, 4, 5, 9]] = True
+    noise = rng.integers(0, 40, images[uncoupled].shape, dtype=np.uint8)
+    images[uncoupled] = np.where(rng.random(noise.shape) < 0.1, noise, 0)
+    coupled = np.where(uncoupled, 0.0, 1.0)
+    data = SegData(
+        images, np.where(uncoupled[:, None, None], False, train.masks[:12]), {"coupled": coupled}
+    )
+    assert has_echo(images)[uncoupled].all()  # not black...
+    assert trainable(data).tolist() == (~uncoupled & has_echo(images)).tolist()  # ...left out
+    assert trainable(SegData(images, data.masks)).tolist() == has_echo(images).tolist()
+    config = TrainConfig(
+        arch="unet", options={"base": 4}, epochs=1, batch_size=2, seed=1, threads=1
+    )
+    calls: list[tuple[int, int, int]] = []
+    fit(data, val.subset(np.arange(4)), config=config, on_batch=lambda *c: calls.append(c))
+    assert len(calls) == -(-int(trainable(data).sum()) // 2) < -(-int(has_echo(images).sum()) // 2)
+    only_noise = data.subset(np.flatnonzero(uncoupled))
+    with pytest.raises(LearnerError, match="no training frame shows an echo"):
+        fit(only_noise, val.subset(np.arange(4)), config=config)
