@@ -17,13 +17,27 @@ from playwright.sync_api import expect
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
-def _wait(predicate: Any, timeout_s: float = 20.0, what: str = "condition") -> None:
+def _wait(
+    predicate: Any, timeout_s: float = 20.0, what: str = "condition", detail: Any = None
+) -> None:
     deadline = time.time() + timeout_s
     while time.time() < deadline:
         if predicate():
             return
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what}" + (f"; {detail()}" if detail else ""))
+
+
+#: the live stages of S1 ("" until the first tick's status)
+S1_STAGES = ("", "clear", "detect", "move_above", "approach", "settle", "s1")
+
+
+def _scan_stage(studio: Any) -> str:
+    """The running scan's stage, or the scan's state once it is not running."""
+    status = studio.scans.status()
+    if status.get("state") != "running":
+        return str(status.get("state"))
+    return str((status.get("live") or {}).get("stage", ""))
 
 
 def _project(client: Any, point: np.ndarray, width: float, height: float) -> tuple[float, float]:
@@ -271,7 +285,21 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     s1_plot = _element_shot(plot)
     s1 = _plot_until(page, title, lambda d: d["n"] >= 2, 30.0, "the phase plot")
     live_tab.click(force=True)  # the stage line is in the Live tab, under the force plot
-    page.get_by_text("S2 · imitation (enBIP)").first.wait_for(timeout=60_000)
+    # The studio leaves S1 for S2. S1 is ~12 s of simulated time, which beside Chromium's
+    # software render on two cores took 24-42 s here (the error says where the scan stands).
+    _wait(
+        lambda: _scan_stage(studio) not in S1_STAGES,
+        240.0,
+        what="the scan to leave S1",
+        detail=lambda: f"the scan's status: {studio.scans.status()}",
+    )
+    assert "s2" in {h["stage"] for h in studio.scans.history}, studio.scans.status()
+    # The browser shows S2's stage line. A browser on a loaded machine (CI's other worker and
+    # Chromium's software render share two cores) can fall as far behind as S2 lasts (~15 s);
+    # viser then sends only the newest text, and that browser's next line is the outcome's.
+    # S2 reaching this browser is what its phase plot shows (below), which keeps every tick.
+    stage_line = page.get_by_text("S2 · imitation (enBIP)")
+    stage_line.or_(page.get_by_text(re.compile(r"finished — "))).first.wait_for(timeout=60_000)
     phase_tab.click(force=True)
     # S2's phase reaches the browser's plot. S2 lasts about 15 s; a browser on a loaded
     # machine (CI's other worker and Chromium's software render share two cores) can fall
@@ -287,7 +315,15 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     client.camera.look_at = probe
     page.wait_for_timeout(1500)
     _shot(page, "scan_s2")
-    page.get_by_text(re.compile(r"finished — ")).first.wait_for(timeout=90_000)
+    # the loop runs the simulator at 0.3-0.6x real time beside this browser's software render
+    # on two cores (a slower CI machine less): S2's ~15 s of simulated time can take a minute
+    _wait(
+        lambda: not studio.scans.running,
+        300.0,
+        what="the scan to finish",
+        detail=lambda: f"the scan's status: {studio.scans.status()}",
+    )
+    page.get_by_text(re.compile(r"finished — ")).first.wait_for(timeout=60_000)
     status = studio.scans.status()
     record = studio.scans.get(status["id"])
     report = record["report"]

@@ -86,3 +86,12 @@ def test_the_plots_end_with_the_scans_last_tick_after_it_finishes() -> None:
     history.clear()
     live.update(plots=True)  # no scan: the last one's plots stay
     assert live.phase_plot.data[0][-1] == np.float32(0.2)
+
+
+def test_every_stage_of_the_scan_has_a_name_on_the_stage_line() -> None:
+    from learner.scan.outcome import Stage
+    from server.studio.ui.scan import STAGE_NAMES
+
+    assert set(STAGE_NAMES) == {s.value for s in Stage}
+    s1 = (Stage.CLEAR, Stage.DETECT, Stage.MOVE_ABOVE, Stage.APPROACH, Stage.SETTLE, Stage.S1)
+    assert all(STAGE_NAMES[s.value].startswith("S1 · ") for s in s1)

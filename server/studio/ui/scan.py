@@ -24,6 +24,7 @@ NEWEST = "newest"
 SEG_OF_MODEL = "the model's (or newest)"
 SEG_TRUTH = "ground truth (simulator)"
 STAGE_NAMES = {
+    "clear": "S1 · clearing the camera's view",
     "detect": "S1 · detecting markers",
     "move_above": "S1 · moving above the path",
     "approach": "S1 · approaching the skin",
