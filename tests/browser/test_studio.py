@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from playwright.sync_api import expect
 
+from learner.scan.outcome import Stage
+
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
@@ -28,8 +30,8 @@ def _wait(
     raise AssertionError(f"timed out waiting for {what}" + (f"; {detail()}" if detail else ""))
 
 
-#: the live stages of S1 ("" until the first tick's status)
-S1_STAGES = ("", "clear", "detect", "move_above", "approach", "settle", "s1")
+#: the live stages before S2, the policy's own order ("" until the first tick's status)
+S1_STAGES = ("", *(s.value for s in tuple(Stage)[: tuple(Stage).index(Stage.S2)]))
 
 
 def _scan_stage(studio: Any) -> str:
@@ -293,7 +295,8 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
         what="the scan to leave S1",
         detail=lambda: f"the scan's status: {studio.scans.status()}",
     )
-    assert "s2" in {h["stage"] for h in studio.scans.history}, studio.scans.status()
+    ticks = tuple(studio.scans.history)  # a copy: the sim thread appends to it
+    assert Stage.S2.value in {h["stage"] for h in ticks}, studio.scans.status()
     # The browser shows S2's stage line. A browser on a loaded machine (CI's other worker and
     # Chromium's software render share two cores) can fall as far behind as S2 lasts (~15 s);
     # viser then sends only the newest text, and that browser's next line is the outcome's.
