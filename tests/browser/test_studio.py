@@ -15,6 +15,7 @@ import pytest
 from playwright.sync_api import expect
 
 from learner.scan.outcome import Stage
+from server.studio.scans import HISTORY_TICKS
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -309,7 +310,9 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     # that far behind, and viser then sends only the latest data: the plot may first show S2
     # with the scan already over, so this asks what it shows, not that it moved while polled.
     s2 = _plot_until(page, title, lambda d: d["maxima"][0] > 0.2, 60.0, "S2's phase in the plot")
-    assert s2["n"] > s1["n"] and s2["t_last"] > s1["t_last"]
+    # The plot holds the last HISTORY_TICKS ticks (20 s at 20 Hz): a slow S1 can fill it before
+    # the first read, so it is its last time that moves on, and its length never shrinks.
+    assert s2["t_last"] > s1["t_last"] and HISTORY_TICKS >= s2["n"] >= s1["n"]
     live_tab.click(force=True)
     assert studio.scans.plan.waypoints_m is not None and studio.scans.plan.future is not None
     client = running.ui.server.get_clients()[page.client_id]
