@@ -3,9 +3,9 @@
 One call does propagation, basis evaluation, the observation-space ensemble Kalman update and the
 prediction, so the Python side pays one dispatch per step instead of ~30 numpy calls. It computes
 exactly what ``EnBIPRun``'s ``"reference"`` step computes (the tests compare the two with the same
-random draws); only the summation order differs. The loops are single-threaded; the two matrix
-products go to BLAS, whose thread count (like the SIMD width the loops are compiled for) changes
-the order of sums, so the last bits, and nothing else.
+random draws); only the summation order differs. The loops are single-threaded; the first of
+the update's two matrix products goes to BLAS, whose thread count (like the SIMD width the loops
+are compiled for) changes the order of sums, so the last bits, and nothing else.
 
 Layout of the packed arrays (all float64, C order):
 
@@ -15,7 +15,7 @@ Layout of the packed arrays (all float64, C order):
 * ``Z (N, 2 + D)``: standard normals: process noise (2) then observation perturbation (D);
 * ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major), φ̇⁰ (N)]``, φ̇⁰ the members'
   initial phase velocities (what ``reversion`` pulls φ̇ back to);
-* ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), ΔXT (N·L), Φ (B),
+* ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), Φ (B),
   gain (L), h (D), y_pre (D)]``.
 """
 
@@ -80,7 +80,7 @@ _FASTMATH = {"reassoc", "contract"}
 def work_size(N: int, D: int, B: int) -> int:
     """Length of the ``work`` buffer of :func:`enkf_step`."""
     L = 2 + D * B
-    return 3 * N * D + D * D + D * L + N * L + B + L + 2 * D
+    return 3 * N * D + D * D + D * L + B + L + 2 * D
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
@@ -138,8 +138,6 @@ def enkf_step(
     o += D * N
     UT = work[o : o + D * L].reshape(D, L)
     o += D * L
-    dXT = work[o : o + N * L].reshape(N, L)
-    o += N * L
     pb = work[o : o + B]
     o += B
     gain = work[o : o + L]  # per column of XT: 1 for φ and φ̇, weight_gain for the weights
@@ -228,24 +226,42 @@ def enkf_step(
         f = 1.0 / S[r, r]
         for i in range(N):
             VT[r, i] *= f
-    # Eqs. (5), (8): Xᵀ += V (HAᵀ Xᵀ)  (the 1/(N-1) factors cancel, HAᵀ A = HAᵀ X).
-    # The two products are BLAS calls: they are 95 % of the arithmetic.
+    # Eqs. (5), (8): Xᵀ += V (HAᵀ Xᵀ)  (the 1/(N-1) factors cancel, HAᵀ A = HAᵀ X), the weights'
+    # columns scaled by weight_gain. The first product is a BLAS call; the second (inner
+    # dimension D = 12) is written out: BLAS is slow for so short an inner dimension (61 µs
+    # here against 19 µs for the first, the same multiply-adds), and four of V's rows per pass
+    # over each member's row, added straight into XT, take ~20 µs with no ΔX buffer.
     np.dot(HAT, XT, UT)
-    np.dot(VT.T, UT, dXT)
-    # ... and, in the same pass, Eq. (12): the ensemble mean x̄ (into UT's first row, now free).
-    # Two simple passes (update, then sum) rather than one: each is one loop LLVM vectorises,
-    # 3x faster than the fused loop, and the sums are added in the same order (same bits).
-    xbar = UT[0]
     gain[0] = 1.0
     gain[1] = 1.0
     for k in range(2, L):
         gain[k] = weight_gain
+    for j in range(D):
+        u = UT[j]
+        for k in range(L):
+            u[k] *= gain[k]
+    D4 = D - D % 4
     for i in range(N):
         row = XT[i]
-        drow = dXT[i]
-        for k in range(L):
-            row[k] += gain[k] * drow[k]
+        for j in range(0, D4, 4):
+            v0 = VT[j, i]
+            v1 = VT[j + 1, i]
+            v2 = VT[j + 2, i]
+            v3 = VT[j + 3, i]
+            u0 = UT[j]
+            u1 = UT[j + 1]
+            u2 = UT[j + 2]
+            u3 = UT[j + 3]
+            for k in range(L):
+                row[k] += v0 * u0[k] + v1 * u1[k] + v2 * u2[k] + v3 * u3[k]
+        for j in range(D4, D):
+            v = VT[j, i]
+            u = UT[j]
+            for k in range(L):
+                row[k] += v * u[k]
         row[0] = abs(row[0])
+    # Eq. (12): the ensemble mean x̄ (into UT's first row, now free), in member order.
+    xbar = UT[0]
     for k in range(L):
         xbar[k] = 0.0
     for i in range(N):
