@@ -229,8 +229,8 @@ def enkf_step(
     # Eqs. (5), (8): Xᵀ += V (HAᵀ Xᵀ)  (the 1/(N-1) factors cancel, HAᵀ A = HAᵀ X), the weights'
     # columns scaled by weight_gain. The first product is a BLAS call; the second (inner
     # dimension D = 12) is written out: BLAS is slow for so short an inner dimension (61 µs
-    # here against 19 µs for the first, the same multiply-adds), and four of V's rows per pass
-    # over each member's row, added straight into XT, take ~20 µs with no ΔX buffer.
+    # here against 19 µs for the first, the same multiply-adds); four of U's rows per pass over
+    # two members' rows, added straight into XT, take ~15 µs with no ΔX buffer.
     np.dot(HAT, XT, UT)
     gain[0] = 1.0
     gain[1] = 1.0
@@ -241,25 +241,40 @@ def enkf_step(
         for k in range(L):
             u[k] *= gain[k]
     D4 = D - D % 4
-    for i in range(N):
-        row = XT[i]
+    for i in range(0, N - 1, 2):  # two members per pass: each row of U is read once for both
+        ra = XT[i]
+        rb = XT[i + 1]
         for j in range(0, D4, 4):
-            v0 = VT[j, i]
-            v1 = VT[j + 1, i]
-            v2 = VT[j + 2, i]
-            v3 = VT[j + 3, i]
-            u0 = UT[j]
-            u1 = UT[j + 1]
-            u2 = UT[j + 2]
-            u3 = UT[j + 3]
+            a0, a1, a2, a3 = VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i]
+            b0, b1 = VT[j, i + 1], VT[j + 1, i + 1]
+            b2, b3 = VT[j + 2, i + 1], VT[j + 3, i + 1]
+            u0, u1, u2, u3 = UT[j], UT[j + 1], UT[j + 2], UT[j + 3]
             for k in range(L):
-                row[k] += v0 * u0[k] + v1 * u1[k] + v2 * u2[k] + v3 * u3[k]
+                x0, x1, x2, x3 = u0[k], u1[k], u2[k], u3[k]
+                ra[k] += a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3
+                rb[k] += b0 * x0 + b1 * x1 + b2 * x2 + b3 * x3
         for j in range(D4, D):
-            v = VT[j, i]
-            u = UT[j]
+            a0 = VT[j, i]
+            b0 = VT[j, i + 1]
+            u0 = UT[j]
             for k in range(L):
-                row[k] += v * u[k]
-        row[0] = abs(row[0])
+                ra[k] += a0 * u0[k]
+                rb[k] += b0 * u0[k]
+    if N % 2:  # the last member of an odd ensemble
+        i = N - 1
+        ra = XT[i]
+        for j in range(0, D4, 4):
+            a0, a1, a2, a3 = VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i]
+            u0, u1, u2, u3 = UT[j], UT[j + 1], UT[j + 2], UT[j + 3]
+            for k in range(L):
+                ra[k] += a0 * u0[k] + a1 * u1[k] + a2 * u2[k] + a3 * u3[k]
+        for j in range(D4, D):
+            a0 = VT[j, i]
+            u0 = UT[j]
+            for k in range(L):
+                ra[k] += a0 * u0[k]
+    for i in range(N):
+        XT[i, 0] = abs(XT[i, 0])
     # Eq. (12): the ensemble mean x̄ (into UT's first row, now free), in member order.
     xbar = UT[0]
     for k in range(L):

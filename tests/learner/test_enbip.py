@@ -48,14 +48,12 @@ def test_fast_step_equals_reference_for_every_strategy(
     assert fast.covariance().shape == (182, 182)
 
 
-@pytest.mark.parametrize("n_dims", [5, 7])
+@pytest.mark.parametrize(("n_dims", "n_demos"), [(5, 21), (7, 20)])
 @pytest.mark.parametrize("update", ["stochastic", "deterministic"])
-def test_fast_step_equals_reference_when_the_dimension_is_not_a_multiple_of_four(
-    n_dims: int, update: str
-) -> None:
-    # The compiled update takes four observed dimensions per pass and the rest one by one.
+def test_fast_step_equals_reference_for_odd_sizes(n_dims: int, n_demos: int, update: str) -> None:
+    # The compiled update takes four dimensions and two members per pass, and the rest apart.
     task = SyntheticTask.create(np.random.default_rng(11), n_dims=n_dims)
-    model = EnBIP.fit(task.demos(np.random.default_rng(12), 20, 80, 120), n_basis=9)
+    model = EnBIP.fit(task.demos(np.random.default_rng(12), n_demos, 80, 120), n_basis=9)
     y, _ = task.demo(np.random.default_rng(13), 100)
     kw = {"update": update, "weight_gain": 0.3}
     fast = model.start(rng=np.random.default_rng(4), **kw)  # type: ignore[arg-type]
@@ -65,7 +63,7 @@ def test_fast_step_equals_reference_when_the_dimension_is_not_a_multiple_of_four
         assert a.phase == pytest.approx(b.phase, abs=1e-10)
         np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(fast.ensemble, ref.ensemble, rtol=1e-8, atol=1e-10)
-    assert fast.ensemble.shape == (2 + 9 * n_dims, 20)
+    assert fast.ensemble.shape == (2 + 9 * n_dims, n_demos)
 
 
 def linear_gaussian_case(n: int, seed: int, method: str) -> tuple[float, float]:
