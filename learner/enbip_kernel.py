@@ -15,8 +15,8 @@ Layout of the packed arrays (all float64, C order):
 * ``Z (N, 2 + D)``: standard normals: process noise (2) then observation perturbation (D);
 * ``const``: ``[sqrt(R) (D), (N-1)·R (D), L_Qᵀ (2×2, row-major), φ̇⁰ (N)]``, φ̇⁰ the members'
   initial phase velocities (what ``reversion`` pulls φ̇ back to);
-* ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), Φ (B),
-  gain (L), h (D), y_pre (D)]``.
+* ``work``: scratch ``[HX (N·D), HAT (D·N), S (D·D), VT (D·N), UT (D·L), Φ (B), h (D),
+  y_pre (D)]``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ _FASTMATH = {"reassoc", "contract"}
 def work_size(N: int, D: int, B: int) -> int:
     """Length of the ``work`` buffer of :func:`enkf_step`."""
     L = 2 + D * B
-    return 3 * N * D + D * D + D * L + B + L + 2 * D
+    return 3 * N * D + D * D + D * L + B + 2 * D
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
@@ -140,8 +140,6 @@ def enkf_step(
     o += D * L
     pb = work[o : o + B]
     o += B
-    gain = work[o : o + L]  # per column of XT: 1 for φ and φ̇, weight_gain for the weights
-    o += L
     h = work[o : o + D]  # one member's h(x_i), accumulated apart from XT (the loop vectorises)
     o += D
     ypre = work[o : o + D]
@@ -232,22 +230,21 @@ def enkf_step(
     # here against 19 µs for the first, the same multiply-adds); four of U's rows per pass over
     # two members' rows, added straight into XT, take ~15 µs with no ΔX buffer.
     np.dot(HAT, XT, UT)
-    gain[0] = 1.0
-    gain[1] = 1.0
-    for k in range(2, L):
-        gain[k] = weight_gain
-    for j in range(D):
-        u = UT[j]
-        for k in range(L):
-            u[k] *= gain[k]
+    if weight_gain != 1.0:
+        for j in range(D):
+            u = UT[j]
+            for k in range(2, L):
+                u[k] *= weight_gain
     D4 = D - D % 4
-    for i in range(0, N - 1, 2):  # two members per pass: each row of U is read once for both
+    for i in range(0, N, 2):  # two members per pass: each row of U is read once for both
+        ib = min(i + 1, N - 1)  # an odd ensemble's last member is paired with itself ...
+        wb = 1.0 if ib != i else 0.0  # ... and updated once
         ra = XT[i]
-        rb = XT[i + 1]
+        rb = XT[ib]
         for j in range(0, D4, 4):
             a0, a1, a2, a3 = VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i]
-            b0, b1 = VT[j, i + 1], VT[j + 1, i + 1]
-            b2, b3 = VT[j + 2, i + 1], VT[j + 3, i + 1]
+            b0, b1 = wb * VT[j, ib], wb * VT[j + 1, ib]
+            b2, b3 = wb * VT[j + 2, ib], wb * VT[j + 3, ib]
             u0, u1, u2, u3 = UT[j], UT[j + 1], UT[j + 2], UT[j + 3]
             for k in range(L):
                 x0, x1, x2, x3 = u0[k], u1[k], u2[k], u3[k]
@@ -255,24 +252,11 @@ def enkf_step(
                 rb[k] += b0 * x0 + b1 * x1 + b2 * x2 + b3 * x3
         for j in range(D4, D):
             a0 = VT[j, i]
-            b0 = VT[j, i + 1]
+            b0 = wb * VT[j, ib]
             u0 = UT[j]
             for k in range(L):
                 ra[k] += a0 * u0[k]
                 rb[k] += b0 * u0[k]
-    if N % 2:  # the last member of an odd ensemble
-        i = N - 1
-        ra = XT[i]
-        for j in range(0, D4, 4):
-            a0, a1, a2, a3 = VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i]
-            u0, u1, u2, u3 = UT[j], UT[j + 1], UT[j + 2], UT[j + 3]
-            for k in range(L):
-                ra[k] += a0 * u0[k] + a1 * u1[k] + a2 * u2[k] + a3 * u3[k]
-        for j in range(D4, D):
-            a0 = VT[j, i]
-            u0 = UT[j]
-            for k in range(L):
-                ra[k] += a0 * u0[k]
     for i in range(N):
         XT[i, 0] = abs(XT[i, 0])
     # Eq. (12): the ensemble mean x̄ (into UT's first row, now free), in member order.
