@@ -93,5 +93,14 @@ def test_every_stage_of_the_scan_has_a_name_on_the_stage_line() -> None:
     from server.studio.ui.scan import STAGE_NAMES
 
     assert set(STAGE_NAMES) == {s.value for s in Stage}
-    s1 = (Stage.CLEAR, Stage.DETECT, Stage.MOVE_ABOVE, Stage.APPROACH, Stage.SETTLE, Stage.S1)
+    # every stage before S2 in the policy's order is part of S1 (the browser test reads them so)
+    s1 = tuple(Stage)[: tuple(Stage).index(Stage.S2)]
+    assert s1 == (
+        Stage.CLEAR,
+        Stage.DETECT,
+        Stage.MOVE_ABOVE,
+        Stage.APPROACH,
+        Stage.SETTLE,
+        Stage.S1,
+    )
     assert all(STAGE_NAMES[s.value].startswith("S1 · ") for s in s1)
