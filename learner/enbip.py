@@ -89,6 +89,18 @@ ROBUST_VELOCITY_WANDER = 0.0
 #: Synthetic phase MAE (3 problems, deterministic update, q = 0): × 1 → 0.0155, × 2 → 0.0145,
 #: × 3 → 0.0144, × 5 → 0.0142, × 10 → 0.0145, × 30 → 0.0161. The scan sets its own (300).
 ROBUST_NOISE_SCALE = 3.0
+#: X₀'s phase distribution N(μ, σ²) of the paper's filter (Sec. 2.2.3).
+PAPER_PHASE_MEAN = 0.01
+PAPER_PHASE_VAR = 1e-4
+#: The robust filter's: every demo's (and a scan's S2's) first tick is phase 0, and a start
+#: offset is carried by the members' speeds while the probe is still: μ = 0.01 kept the phase
+#: about 0.012 ahead over the first third. Leave-one-out (50 demos, A–C, R × 300) 0.0266 →
+#: 0.0256; synthetic 0.0144 → 0.0139, unobserved prediction 0.111 → 0.098 (NOTATION.md).
+ROBUST_PHASE_MEAN = 0.0
+ROBUST_PHASE_VAR = 1e-5
+#: c of the robust filter's observation variance ``noise_scale·(R_obs + c·R_rep)``, R_rep the
+#: model's :meth:`EnBIP.representation_error` (NOTATION.md, "The representation error").
+ROBUST_REPRESENTATION_NOISE = 0.03
 
 #: ``min_members`` that fills a few-demo ensemble to the paper's N = 50 with members drawn from the
 #: demos' diagonal prior (see ``EnBIPRun``). Not a default: it helps the phase estimate in open
@@ -122,6 +134,7 @@ class EnBIP:
         self._fit = fit
         self._ridge = float(ridge)
         self._metadata: dict[str, Any] = dict(metadata or {})
+        self._representation: FloatArray | None = None
 
     @classmethod
     def fit(
@@ -220,6 +233,35 @@ class EnBIP:
             / float(np.mean(self._fit.lengths))
         )
 
+    def representation_error(self) -> FloatArray:
+        """``(D,)`` how far a new demo lies outside what the ensemble can express.
+
+        The update moves the ensemble only within its own span: the mean weights plus
+        combinations of the members' deviations from them (N − 1 directions of the B·D weights).
+        A demo not among the members differs from the best such combination, and that
+        difference is observation error the fit's residuals R_obs do not contain. Estimated by
+        leaving each demo out in turn: project its weights onto the others' span (least squares),
+        and average the remaining difference's square in each dimension over the demo's phase.
+        It is large for few demos (8 demos: about 70 × R_obs on the default library) and small
+        for many (50: about 8 ×). Computed once per model.
+        """
+        if self._representation is None:
+            W = self._fit.weights  # (N, D, B)
+            N, D, B = W.shape
+            flat = W.reshape(N, D * B)
+            Psi = self._basis(np.linspace(0.0, 1.0, 101))  # (G, B)
+            total = np.zeros(D)
+            for j in range(N):
+                others = np.delete(flat, j, axis=0)
+                mean = others.mean(axis=0)
+                A = others - mean  # (N-1, D·B)
+                x = flat[j] - mean
+                coef, *_ = np.linalg.lstsq(A.T, x, rcond=None)
+                r = (x - A.T @ coef).reshape(D, B)
+                total += np.mean((Psi @ r.T) ** 2, axis=0)
+            self._representation = total / N
+        return self._representation.copy()
+
     def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mean and standard deviation over the demos' fitted trajectories, each ``(T, D)``.
 
@@ -236,8 +278,8 @@ class EnBIP:
         observed: ArrayLike | None = None,
         rng: np.random.Generator | int | None = None,
         *,
-        phase_mean: float = 0.01,
-        phase_var: float = 1e-4,
+        phase_mean: float | None = None,
+        phase_var: float | None = None,
         process_noise: float | None = None,
         noise_scale: float | None = None,
         unobserved_noise: float = 1e8,
@@ -251,14 +293,18 @@ class EnBIP:
         weight_gain: float = 1.0,
         update: UpdateName | None = None,
         velocity_reversion: float = 0.0,
+        representation_noise: float | None = None,
     ) -> EnBIPRun:
         """Start an inference run (Sec. 2.2.3): one ensemble member per demo.
 
         Args:
             observed: ``(D,)`` bool mask of the observed dimensions (default: all).
             rng: random generator or seed for the initial phases and all noise.
-            phase_mean: mean of the initial phase distribution N(μ, σ²) (paper: 0.01).
-            phase_var: its variance (paper: 1e-4).
+            phase_mean: mean of the initial phase distribution N(μ, σ²), reflected at 0; None
+                takes the filter's: 0.01 (``"paper"``) or ``ROBUST_PHASE_MEAN`` = 0
+                (``"robust"``: every demo's phase starts at 0).
+            phase_var: its variance; None takes the filter's: 1e-4 (``"paper"``) or
+                ``ROBUST_PHASE_VAR`` = 1e-5 (``"robust"``).
             process_noise: q of the constant-velocity process noise
                 ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step; None
                 takes the filter's: 1e-8 (``"paper"``) or :meth:`velocity_process_noise`
@@ -294,6 +340,9 @@ class EnBIP:
                 paper's and the default, keeps it constant). An ablation only: it helps
                 leave-one-out on the recorded demos and hurts the synthetic problem
                 (NOTATION.md, "A mean-reverting phase velocity").
+            representation_noise: c, adds ``c ·`` :meth:`representation_error` to R_obs before
+                ``noise_scale`` multiplies it; None takes the filter's: 0 (``"paper"``) or
+                ``ROBUST_REPRESENTATION_NOISE`` = 0.03 (``"robust"``).
         """
         if filter not in ("paper", "robust"):
             raise EnBIPError(f"filter must be 'paper' or 'robust', got {filter!r}")
@@ -302,6 +351,12 @@ class EnBIP:
             process_noise = PAPER_PROCESS_NOISE if paper else self.velocity_process_noise()
         if noise_scale is None:
             noise_scale = 1.0 if paper else ROBUST_NOISE_SCALE
+        if phase_mean is None:
+            phase_mean = PAPER_PHASE_MEAN if paper else ROBUST_PHASE_MEAN
+        if phase_var is None:
+            phase_var = PAPER_PHASE_VAR if paper else ROBUST_PHASE_VAR
+        if representation_noise is None:
+            representation_noise = 0.0 if paper else ROBUST_REPRESENTATION_NOISE
         if update is None:
             update = "stochastic" if paper else "deterministic"
         return EnBIPRun(
@@ -322,6 +377,7 @@ class EnBIP:
             weight_gain=weight_gain,
             update=update,
             velocity_reversion=velocity_reversion,
+            representation_noise=representation_noise,
         )
 
     # -- persistence ------------------------------------------------------------------------

@@ -84,6 +84,7 @@ class EnBIPRun:
         weight_gain: float = 1.0,
         update: UpdateName = "stochastic",
         velocity_reversion: float = 0.0,
+        representation_noise: float = 0.0,
     ) -> None:
         D, B, N_all = model.n_dims, model.n_basis, model.n_demos
         fit = model._fit
@@ -105,6 +106,7 @@ class EnBIPRun:
             ("phase_spread_floor", phase_spread_floor),
             ("weight_gain", weight_gain),
             ("velocity_reversion", velocity_reversion),
+            ("representation_noise", representation_noise),
         ):
             if not math.isfinite(value) or (name != "phase_mean" and value < 0.0):
                 raise EnBIPError(f"{name} must be a finite number >= 0, got {value}")
@@ -145,7 +147,10 @@ class EnBIPRun:
         self.N, self.D, self.B, self.L = N, D, B, L
 
         # Observation noise (Eq. 6): observed R_obs, unobserved made huge (Sec. 2.2.3).
-        R = fit.R_obs * noise_scale
+        R = fit.R_obs
+        if representation_noise > 0.0:
+            R = R + representation_noise * model.representation_error()
+        R = R * noise_scale
         self._R = np.where(mask, R, unobserved_noise * (R + fit.second_moment))
         self._sqrtR = np.sqrt(self._R)
         # Eq. (4) with Δt = 1 step: white-noise-acceleration covariance of (φ, φ̇).

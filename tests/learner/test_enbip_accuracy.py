@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from learner.enbip import PAPER_PROCESS_NOISE, PRIOR_MEMBERS, EnBIP, EnBIPError
+from learner.enbip import (
+    PAPER_PHASE_MEAN,
+    PAPER_PHASE_VAR,
+    PAPER_PROCESS_NOISE,
+    PRIOR_MEMBERS,
+    EnBIP,
+    EnBIPError,
+)
 from learner.enbip_accuracy import Accuracy, leave_one_out_accuracy, synthetic_accuracy
 from learner.synthetic import SyntheticTask
 
@@ -95,6 +102,9 @@ def test_paper_filter_reproduces_the_numbers_before_issue_13() -> None:
         process_noise=PAPER_PROCESS_NOISE,
         noise_scale=1.0,
         update="stochastic",
+        phase_mean=PAPER_PHASE_MEAN,
+        phase_var=PAPER_PHASE_VAR,
+        representation_noise=0.0,
     )
     assert [explicit.step(obs).phase for obs in y] == phase
 
@@ -146,10 +156,60 @@ def test_few_demos_robust_filter_beats_the_paper_filter_and_the_weight_gain_help
     paper = accuracy(filter="paper")
     robust = accuracy(filter="robust")
     damped = accuracy(filter="robust", weight_gain=0.3)  # the scan's
-    # measured: paper 0.088, robust 0.049, robust with weight gain 0.3 0.031
-    assert paper.phase_mae > 0.07 > 0.055 > robust.phase_mae > 0.04 > damped.phase_mae
-    assert robust.pred_observed < 0.6 * paper.pred_observed  # measured 0.64 vs 1.45
-    assert damped.pred_unobserved < 0.3 * paper.pred_unobserved  # 0.34 vs 2.16
+    # measured: paper 0.088, robust 0.034, robust with weight gain 0.3 0.035 (with the paper's
+    # start phase N(0.01, 1e-4): robust 0.046, its unobserved prediction 2.64)
+    assert paper.phase_mae > 0.07 > 0.04 > max(robust.phase_mae, damped.phase_mae)
+    assert robust.pred_observed < 0.6 * paper.pred_observed  # measured 0.51 vs 1.45
+    assert robust.pred_unobserved < 0.6 * paper.pred_unobserved  # 0.96 vs 2.16
+    # the damped weight update predicts better again: 0.28 vs 0.51, 0.68 vs 0.96
+    assert damped.pred_observed < 0.7 * robust.pred_observed
+    assert damped.pred_unobserved < 0.8 * robust.pred_unobserved
+
+
+def test_the_robust_filter_starts_at_phase_zero_and_that_helps_few_demos() -> None:
+    task = SyntheticTask.create(np.random.default_rng(3))
+    model = EnBIP.fit(task.demos(np.random.default_rng(4), 8, 250, 350), n_basis=15)
+    phases = model.start(rng=np.random.default_rng(0)).ensemble[0]
+    assert abs(phases.mean()) < 0.01 and phases.std() < 0.005  # N(0, 1e-5), reflected at 0
+    paper = model.start(rng=np.random.default_rng(0), filter="paper").ensemble[0]
+    assert paper.mean() > 0.005  # the paper's N(0.01, 1e-4)
+
+    def accuracy(**start: object) -> Accuracy:
+        return synthetic_accuracy(
+            problems=2, filter_seeds=1, tests=2, n_demos=8, hold=0.2, start_options=start
+        )
+
+    # measured: 0.034 from phase 0, 0.046 from the paper's start phase
+    new = accuracy(filter="robust")
+    old = accuracy(filter="robust", phase_mean=PAPER_PHASE_MEAN, phase_var=PAPER_PHASE_VAR)
+    assert new.phase_mae < old.phase_mae - 0.006
+    assert new.phase_mae_by_decile[0] < old.phase_mae_by_decile[0]
+
+
+def test_the_representation_error_is_what_the_others_span_cannot_express() -> None:
+    task = SyntheticTask.create(np.random.default_rng(11))
+    demos = task.demos(np.random.default_rng(12), 30, 250, 350)
+    many = EnBIP.fit(demos, n_basis=15)
+    few = EnBIP.fit(demos[:8], n_basis=15)
+    assert np.all(few.representation_error() > many.representation_error())
+    assert np.all(many.representation_error() > 0)
+    # demos that are combinations of three shapes: any one is a combination of the others
+    rng = np.random.default_rng(13)
+    base = [d[:260] for d in demos[:3]]
+    mixed = [
+        sum(c * b for c, b in zip(rng.dirichlet(np.ones(3)), base, strict=True)) for _ in range(8)
+    ]
+    spanned = EnBIP.fit(mixed, n_basis=15)
+    assert np.all(spanned.representation_error() < 1e-9 * few.representation_error())
+    # the robust filter adds k·R_rep to the observed dimensions' variance; the paper's does not
+    mask = np.ones(12, dtype=bool)
+    mask[6:] = False
+    run = few.start(observed=mask, noise_scale=300.0, representation_noise=0.03)
+    want = 300.0 * (few.R_obs + 0.03 * few.representation_error())
+    np.testing.assert_allclose(run._R[mask], want[mask], rtol=1e-12)
+    assert np.all(few.start(filter="paper")._R == few.R_obs)
+    with pytest.raises(EnBIPError, match="representation_noise"):
+        few.start(representation_noise=-1.0)
 
 
 def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference() -> None:
