@@ -101,6 +101,9 @@ ROBUST_PHASE_VAR = 1e-5
 #: c of the robust filter's observation variance ``noise_scale·(R_obs + c·R_rep)``, R_rep the
 #: model's :meth:`EnBIP.representation_error` (NOTATION.md, "The representation error").
 ROBUST_REPRESENTATION_NOISE = 0.03
+#: :meth:`EnBIP.representation_error` leaves out at most this many demos (its cost grows as
+#: N³: 0.1 s for 50 demos, 5 s for 200 if every one is left out).
+REPRESENTATION_LEAVE_OUTS = 64
 
 #: ``min_members`` that fills a few-demo ensemble to the paper's N = 50 with members drawn from the
 #: demos' diagonal prior (see ``EnBIPRun``). Not a default: it helps the phase estimate in open
@@ -243,15 +246,18 @@ class EnBIP:
         leaving each demo out in turn: project its weights onto the others' span (least squares),
         and average the remaining difference's square in each dimension over the demo's phase.
         It is large for few demos (8 demos: about 70 × R_obs on the default library) and small
-        for many (50: about 8 ×). Computed once per model.
+        for many (50: about 8 ×). Computed once per model (0.1 s for 50 demos; beyond
+        ``REPRESENTATION_LEAVE_OUTS`` demos, averaged over that many left out, evenly spaced),
+        so a scan asks for it before its loop starts (`learner.scan.s2.ScanModel.from_enbip`).
         """
         if self._representation is None:
             W = self._fit.weights  # (N, D, B)
             N, D, B = W.shape
             flat = W.reshape(N, D * B)
             Psi = self._basis(np.linspace(0.0, 1.0, 101))  # (G, B)
+            left_out = np.unique(np.linspace(0, N - 1, min(N, REPRESENTATION_LEAVE_OUTS)).round())
             total = np.zeros(D)
-            for j in range(N):
+            for j in left_out.astype(int):
                 others = np.delete(flat, j, axis=0)
                 mean = others.mean(axis=0)
                 A = others - mean  # (N-1, D·B)
@@ -259,7 +265,7 @@ class EnBIP:
                 coef, *_ = np.linalg.lstsq(A.T, x, rcond=None)
                 r = (x - A.T @ coef).reshape(D, B)
                 total += np.mean((Psi @ r.T) ** 2, axis=0)
-            self._representation = total / N
+            self._representation = total / left_out.size
         return self._representation.copy()
 
     def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:

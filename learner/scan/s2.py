@@ -86,6 +86,7 @@ class ScanModel:
         body = meta.get("body", "flange")
         if body not in ("probe", "flange"):
             raise ScanModelError(f"unknown body {body!r} in the model metadata")
+        model.representation_error()  # computed once, here rather than at S2's first tick
         return cls(
             enbip=model,
             q_r=q_r / np.linalg.norm(q_r),

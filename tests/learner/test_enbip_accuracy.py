@@ -212,6 +212,27 @@ def test_the_representation_error_is_what_the_others_span_cannot_express() -> No
         few.start(representation_noise=-1.0)
 
 
+def test_the_representation_error_of_many_demos_leaves_out_an_even_sample(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    task = SyntheticTask.create(np.random.default_rng(14))
+    demos = task.demos(np.random.default_rng(15), 12, 250, 300)
+    full = EnBIP.fit(demos, n_basis=15).representation_error()
+    monkeypatch.setattr("learner.enbip.REPRESENTATION_LEAVE_OUTS", 4)
+    sampled = EnBIP.fit(demos, n_basis=15)
+    W = sampled.weights.reshape(12, -1)
+    Psi = sampled.basis(np.linspace(0.0, 1.0, 101))
+    want = np.zeros(12)
+    for j in (0, 4, 7, 11):  # np.linspace(0, 11, 4), rounded
+        others = np.delete(W, j, axis=0)
+        A = others - others.mean(axis=0)
+        x = W[j] - others.mean(axis=0)
+        r = x - A.T @ np.linalg.lstsq(A.T, x, rcond=None)[0]
+        want += np.mean((Psi @ r.reshape(12, 15).T) ** 2, axis=0) / 4
+    np.testing.assert_allclose(sampled.representation_error(), want, rtol=1e-9)
+    assert not np.allclose(want, full, rtol=1e-3)  # a sample, not every demo
+
+
 def test_prior_members_fill_the_ensemble_and_the_fast_step_equals_the_reference() -> None:
     task = SyntheticTask.create(np.random.default_rng(5))
     model = EnBIP.fit(task.warped_demos(np.random.default_rng(6), 8, 200, 260))

@@ -315,6 +315,10 @@ def test_strategy_masks_and_model_metadata() -> None:
     )
     with pytest.raises(ScanModelError, match="D = 6"):
         ScanModel.from_enbip(bad)
+    good = EnBIP.fit(demos, n_basis=8, metadata={"q_r_wxyz": [1, 0, 0, 0], "xi_r": [0] * 6})
+    assert good._representation is None
+    ScanModel.from_enbip(good)  # computes the representation error before any loop starts
+    assert good._representation is not None
 
 
 def test_the_policy_acts_on_the_previous_ticks_frame_with_one_tick_of_latency(model) -> None:
