@@ -112,7 +112,10 @@ class ScanConfig:
         observation_noise_scale: multiplies R_obs (`EnBIP.start(noise_scale=...)`). R_obs comes
             from the fit residuals of smooth demos and is far below the live sensor and
             segmentation noise; with it the update chases every deviation of the robot's own
-            pose and the loop runs away. Scaled, the update corrects the phase gently.
+            pose and the loop runs away. Scaled, the update corrects the phase gently. The
+            robust filter scales R_obs together with its representation error (how far a new
+            demo lies outside the ensemble's span, `EnBIP.representation_error`), which is
+            what grows when the model has few demos.
         phase_spread_floor: the ensemble's phase spread is kept at least this (std), see
             `EnBIP.start`: without it the phase of some scans froze at a pause in the demos
             (φ̄ ≈ 0.2 while the probe went on to the end), 2–4 of 10 runs.
