@@ -315,8 +315,9 @@ class EnBIP:
                 ``Q = q [[1/3, 1/2], [1/2, 1]]`` on (φ, φ̇), Eq. (4) with Δt = 1 step; None
                 takes the filter's: 1e-8 (``"paper"``) or :meth:`velocity_process_noise`
                 (``"robust"``).
-            noise_scale: multiplies R_obs (the fit residual variances); None takes the
-                filter's: 1 (``"paper"``) or ``ROBUST_NOISE_SCALE`` (``"robust"``).
+            noise_scale: multiplies R_obs (the fit residual variances) plus the
+                ``representation_noise`` term; None takes the filter's: 1 (``"paper"``) or
+                ``ROBUST_NOISE_SCALE`` (``"robust"``).
             unobserved_noise: an unobserved dimension gets the observation variance
                 ``unobserved_noise · (R_d + E[y_d²])``.
             phase_lookahead: Δφ of Eq. (13); None uses the ensemble-mean φ̇ of each step.
