@@ -115,6 +115,29 @@ FORMAT_NAME = "liverscan-enbip"
 FORMAT_VERSION = 1
 
 
+def leave_out_residuals(weights: FloatArray, left_out: Sequence[int]) -> FloatArray:
+    """``(J, D, B)``: each left-out demo's weights minus their projection onto the others' span.
+
+    Args:
+        weights: ``(N, D, B)`` the demos' basis weights.
+        left_out: the J demos to leave out, one at a time.
+
+    The span is the others' mean plus combinations of their deviations from it (least squares,
+    minimum norm), i.e. what an ensemble of the other demos can reach.
+    """
+    N, D, B = weights.shape
+    flat = weights.reshape(N, D * B)
+    out = np.empty((len(left_out), D, B))
+    for k, j in enumerate(left_out):
+        others = np.delete(flat, j, axis=0)
+        mean = others.mean(axis=0)
+        A = others - mean  # (N-1, D·B)
+        x = flat[j] - mean
+        coef, *_ = np.linalg.lstsq(A.T, x, rcond=None)
+        out[k] = (x - A.T @ coef).reshape(D, B)
+    return out
+
+
 class ModelFileError(LearnerError, ValueError):
     """A file that is not an enBIP model, or one written by an incompatible version."""
 
@@ -251,21 +274,12 @@ class EnBIP:
         so a scan asks for it before its loop starts (`learner.scan.s2.ScanModel.from_enbip`).
         """
         if self._representation is None:
-            W = self._fit.weights  # (N, D, B)
-            N, D, B = W.shape
-            flat = W.reshape(N, D * B)
-            Psi = self._basis(np.linspace(0.0, 1.0, 101))  # (G, B)
+            N = self.n_demos
             left_out = np.unique(np.linspace(0, N - 1, min(N, REPRESENTATION_LEAVE_OUTS)).round())
-            total = np.zeros(D)
-            for j in left_out.astype(int):
-                others = np.delete(flat, j, axis=0)
-                mean = others.mean(axis=0)
-                A = others - mean  # (N-1, D·B)
-                x = flat[j] - mean
-                coef, *_ = np.linalg.lstsq(A.T, x, rcond=None)
-                r = (x - A.T @ coef).reshape(D, B)
-                total += np.mean((Psi @ r.T) ** 2, axis=0)
-            self._representation = total / left_out.size
+            r = leave_out_residuals(self._fit.weights, left_out.astype(int).tolist())  # (J, D, B)
+            Psi = self._basis(np.linspace(0.0, 1.0, 101))  # (G, B)
+            traj = np.einsum("gb,jdb->jgd", Psi, r)
+            self._representation = np.mean(traj**2, axis=(0, 1))
         return self._representation.copy()
 
     def distribution(self, phase: ArrayLike) -> tuple[FloatArray, FloatArray]:

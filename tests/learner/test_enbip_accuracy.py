@@ -12,6 +12,7 @@ from learner.enbip import (
     PRIOR_MEMBERS,
     EnBIP,
     EnBIPError,
+    leave_out_residuals,
 )
 from learner.enbip_accuracy import Accuracy, leave_one_out_accuracy, synthetic_accuracy
 from learner.synthetic import SyntheticTask
@@ -201,7 +202,7 @@ def test_the_representation_error_is_what_the_others_span_cannot_express() -> No
     ]
     spanned = EnBIP.fit(mixed, n_basis=15)
     assert np.all(spanned.representation_error() < 1e-9 * few.representation_error())
-    # the robust filter adds k·R_rep to the observed dimensions' variance; the paper's does not
+    # the robust filter's observed variance is noise_scale·(R_obs + c·R_rep); the paper's is R_obs
     mask = np.ones(12, dtype=bool)
     mask[6:] = False
     run = few.start(observed=mask, noise_scale=300.0, representation_noise=0.03)
@@ -220,15 +221,16 @@ def test_the_representation_error_of_many_demos_leaves_out_an_even_sample(
     full = EnBIP.fit(demos, n_basis=15).representation_error()
     monkeypatch.setattr("learner.enbip.REPRESENTATION_LEAVE_OUTS", 4)
     sampled = EnBIP.fit(demos, n_basis=15)
-    W = sampled.weights.reshape(12, -1)
-    Psi = sampled.basis(np.linspace(0.0, 1.0, 101))
-    want = np.zeros(12)
-    for j in (0, 4, 7, 11):  # np.linspace(0, 11, 4), rounded
-        others = np.delete(W, j, axis=0)
+    W = sampled.weights
+    r = leave_out_residuals(W, [0, 4, 7, 11])  # np.linspace(0, 11, 4), rounded
+    # each residual is orthogonal to the others' deviations and is what the span cannot reach
+    for k, j in enumerate((0, 4, 7, 11)):
+        others = np.delete(W.reshape(12, -1), j, axis=0)
         A = others - others.mean(axis=0)
-        x = W[j] - others.mean(axis=0)
-        r = x - A.T @ np.linalg.lstsq(A.T, x, rcond=None)[0]
-        want += np.mean((Psi @ r.reshape(12, 15).T) ** 2, axis=0) / 4
+        assert np.abs(A @ r[k].ravel()).max() < 1e-9 * np.linalg.norm(A) * np.linalg.norm(r[k])
+        assert np.linalg.norm(r[k]) > 0
+    Psi = sampled.basis(np.linspace(0.0, 1.0, 101))
+    want = np.mean(np.einsum("gb,jdb->jgd", Psi, r) ** 2, axis=(0, 1))
     np.testing.assert_allclose(sampled.representation_error(), want, rtol=1e-9)
     assert not np.allclose(want, full, rtol=1e-3)  # a sample, not every demo
 
