@@ -115,6 +115,8 @@ class SimLoop:
         self.ticks_total = 0
         self._startup_error: BaseException | None = None
         self._on_controller_end: list[Callable[[str, dict[str, Any]], None]] = []
+        #: hold the simulated world still: no tick, also inside an exclusive function (a scan,
+        #: which goes on where it stood); queued calls and the emergency stop are still served
         self.paused = False
         self.exclusive = ""  # name of the function owning the loop ("" = the loop ticks itself)
         self._abort_exclusive = False
@@ -229,6 +231,11 @@ class SimLoop:
                     self._sleep_until(state["deadline"])
                     state["deadline"] += self.dt_s
                 self._drain_calls()
+                if self.paused:
+                    while self.paused and not (self._abort_exclusive or self._stop.is_set()):
+                        time.sleep(self.dt_s)
+                        self._drain_calls()
+                    state["deadline"] = time.perf_counter() + self.dt_s  # a pause is not late
                 state["wake"] = time.perf_counter()
                 if self._abort_exclusive or self._stop.is_set():
                     raise ExclusiveAborted(f"{name} aborted")

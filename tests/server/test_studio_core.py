@@ -68,6 +68,49 @@ def test_sim_loop_runs_calls_on_its_own_thread_and_counts_missed_ticks() -> None
     assert not loop.running
 
 
+def test_a_paused_loop_holds_an_exclusive_function_and_still_serves_calls_and_aborts() -> None:
+    loop = SimLoop(FakeRig, realtime=True, rate_hz=20.0)
+    loop.start()
+    ticks: list[float] = []
+    stop = threading.Event()
+
+    def scan(rig: Any, hook: Any) -> int:
+        while not stop.is_set():
+            hook(rig.tick(), {})
+            ticks.append(time.time())
+        return len(ticks)
+
+    try:
+        done = loop.run_exclusive("scan", scan)
+        _until(lambda: len(ticks) > 3)
+        loop.paused = True
+        time.sleep(0.2)  # the tick under way ends
+        held = len(ticks)
+        time.sleep(0.6)
+        assert len(ticks) == held  # 12 ticks' time without one
+        assert loop.call(lambda rig: threading.current_thread().name) == "sim"  # still served
+        loop.paused = False
+        _until(lambda: len(ticks) > held + 3)
+        assert loop.stats().missed <= 2  # the pause is not counted as late ticks
+        loop.paused = True
+        time.sleep(0.2)
+        loop.call(lambda rig: loop.abort_exclusive())  # as the emergency stop does
+        with pytest.raises(Exception, match="scan aborted"):
+            done.result(timeout=5)
+        assert not loop.exclusive
+    finally:
+        stop.set()
+        loop.paused = False
+        loop.stop()
+
+
+def _until(predicate: Any, timeout_s: float = 10.0) -> None:
+    deadline = time.time() + timeout_s
+    while not predicate():
+        assert time.time() < deadline, "timed out"
+        time.sleep(0.02)
+
+
 def test_jobs_report_progress_and_cancel() -> None:
     jobs = JobManager(max_running=1)
     gate = threading.Event()
