@@ -276,17 +276,46 @@ def test_a_real_scan_shows_its_stage_plots_and_report(
     page.get_by_role("button", name="Start scan").click(force=True)
     _wait(lambda: studio.scans.running, what="the scan to start")
     assert studio.scans.current["options"]["seg_model"] == "truth"
-    # S1's first sub-stage can pass before a loaded machine's software render shows it
-    page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=30_000)
-    assert studio.mode == "scan"
-    _shot(page, "scan_s1")
+
+    # The simulator is held in S1 while the browser draws it. The scan runs on simulated time,
+    # so it goes on where it stood; a browser on a loaded machine (CI's other worker and
+    # Chromium's software render share two cores) could otherwise first draw the plot after S2
+    # had begun or even ended, and the S1 read below would not be S1's (CI: 339.85 > 339.85).
+    def plotted_s1() -> bool:  # the UI has sent this scan's S1 ticks to the phase plot
+        times = running.ui.scan_live.phase_plot.data[0]
+        return (
+            _scan_stage(studio) in S1_STAGES[1:]
+            and len(times) > 2
+            and float(times[-1]) >= float(studio.scans.history[0]["t_s"]) - 1e-3
+        )
+
+    _wait(
+        plotted_s1,
+        60.0,
+        what="the scan's first S1 ticks in the plot",
+        detail=lambda: f"the scan's status: {studio.scans.status()}",
+    )
     live_tab = page.get_by_role("tab", name="Live")
     phase_tab = page.get_by_role("tab", name="Phase")  # the Live panel's plots
     title = "Phase, phase velocity, and progress"
-    phase_tab.click(force=True)
     plot = page.locator(".uplot", has_text=title)
-    s1_plot = _element_shot(plot)
-    s1 = _plot_until(page, title, lambda d: d["n"] >= 2, 30.0, "the phase plot")
+    studio.loop.paused = True  # between ticks: the tick under way, if any, still ends
+    try:
+        time.sleep(0.5)
+        assert _scan_stage(studio) in S1_STAGES[1:], studio.scans.status()
+        first_t = float(studio.scans.history[0]["t_s"])  # the scan's first tick
+        page.get_by_text(re.compile(r"S1 · ")).first.wait_for(timeout=60_000)
+        assert studio.mode == "scan"
+        _shot(page, "scan_s1")
+        phase_tab.click(force=True)
+        # the plot as last drawn (the UI draws plots every few ticks): this scan's, all S1
+        s1 = _plot_until(
+            page, title, lambda d: d["t_last"] >= first_t - 1e-3, 60.0, "the scan's S1 ticks"
+        )
+        assert s1["n"] >= 2 and s1["maxima"][0] == 0.0, s1  # no phase in S1
+        s1_plot = _element_shot(plot)
+    finally:
+        studio.loop.paused = False
     live_tab.click(force=True)  # the stage line is in the Live tab, under the force plot
     # The studio leaves S1 for S2. S1 is ~12 s of simulated time, which beside Chromium's
     # software render on two cores took 24-42 s here (the error says where the scan stands).
