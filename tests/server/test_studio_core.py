@@ -18,7 +18,7 @@ from server.studio.control import AccessControl, is_loopback
 from server.studio.fake_rig import FakeRig
 from server.studio.guide import step_towards
 from server.studio.jobs import JobManager, JobState
-from server.studio.simloop import SimLoop
+from server.studio.simloop import ExclusiveAborted, SimLoop
 
 
 def _pose(rotvec: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -69,7 +69,7 @@ def test_sim_loop_runs_calls_on_its_own_thread_and_counts_missed_ticks() -> None
 
 
 def test_a_paused_loop_holds_an_exclusive_function_and_still_serves_calls_and_aborts() -> None:
-    loop = SimLoop(FakeRig, realtime=True, rate_hz=20.0)
+    loop = SimLoop(FakeRig, realtime=True, rate_hz=5.0)  # 200 ms slots: no tick here is late
     loop.start()
     ticks: list[float] = []
     stop = threading.Event()
@@ -84,18 +84,20 @@ def test_a_paused_loop_holds_an_exclusive_function_and_still_serves_calls_and_ab
         done = loop.run_exclusive("scan", scan)
         _until(lambda: len(ticks) > 3)
         loop.paused = True
-        time.sleep(0.2)  # the tick under way ends
+        time.sleep(0.5)  # the tick under way ends
         held = len(ticks)
-        time.sleep(0.6)
-        assert len(ticks) == held  # 12 ticks' time without one
+        time.sleep(1.0)
+        assert len(ticks) == held  # 5 ticks' time without one
         assert loop.call(lambda rig: threading.current_thread().name) == "sim"  # still served
+        missed = loop.stats().missed
         loop.paused = False
-        _until(lambda: len(ticks) > held + 3)
-        assert loop.stats().missed <= 2  # the pause is not counted as late ticks
+        # held + 1 is the tick the pause held; the next one is the first timed after the pause
+        _until(lambda: len(ticks) > held + 1)
+        assert loop.stats().missed == missed  # the pause is not a late tick
         loop.paused = True
-        time.sleep(0.2)
+        time.sleep(0.5)
         loop.call(lambda rig: loop.abort_exclusive())  # as the emergency stop does
-        with pytest.raises(Exception, match="scan aborted"):
+        with pytest.raises(ExclusiveAborted, match="scan aborted"):
             done.result(timeout=5)
         assert not loop.exclusive
     finally:
