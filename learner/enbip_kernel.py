@@ -3,9 +3,9 @@
 One call does propagation, basis evaluation, the observation-space ensemble Kalman update and the
 prediction, so the Python side pays one dispatch per step instead of ~30 numpy calls. It computes
 exactly what ``EnBIPRun``'s ``"reference"`` step computes (the tests compare the two with the same
-random draws); only the summation order differs. The loops are single-threaded; the first of
-the update's two matrix products goes to BLAS, whose thread count (like the SIMD width the loops
-are compiled for) changes the order of sums, so the last bits, and nothing else.
+random draws); only the summation order differs. Everything is single-threaded loops (no BLAS
+call); the SIMD width they are compiled for changes the order of sums, so the last bits, and
+nothing else.
 
 Layout of the packed arrays (all float64, C order):
 
@@ -225,11 +225,37 @@ def enkf_step(
         for i in range(N):
             VT[r, i] *= f
     # Eqs. (5), (8): Xᵀ += V (HAᵀ Xᵀ)  (the 1/(N-1) factors cancel, HAᵀ A = HAᵀ X), the weights'
-    # columns scaled by weight_gain. The first product is a BLAS call; the second (inner
-    # dimension D = 12) is written out: BLAS is slow for so short an inner dimension (61 µs
-    # here against 19 µs for the first, the same multiply-adds); four of U's rows per pass over
-    # two members' rows, added straight into XT, take ~15 µs with no ΔX buffer.
-    np.dot(HAT, XT, UT)
+    # columns scaled by weight_gain. Both products are written out; BLAS is slow for shapes
+    # this small (2026-12-25, N = 50, L = 182, D = 12: the first 7.8 µs as a BLAS call against
+    # 4.9 µs here; the second, inner dimension D, was 61 µs against ~15 µs on a slower day).
+    # U = HAᵀ Xᵀ: two of U's rows per pass over four members' rows (XT's rows stay in L1).
+    for j in range(D):
+        u = UT[j]
+        for k in range(L):
+            u[k] = 0.0
+    N4 = N - N % 4
+    for j in range(0, D, 2):
+        jb = min(j + 1, D - 1)  # an odd D's last row is paired with itself ...
+        wb = 1.0 if jb != j else 0.0  # ... and summed once
+        ua = UT[j]
+        ub = UT[jb]
+        for i in range(0, N4, 4):
+            a0, a1, a2, a3 = HAT[j, i], HAT[j, i + 1], HAT[j, i + 2], HAT[j, i + 3]
+            b0, b1 = wb * HAT[jb, i], wb * HAT[jb, i + 1]
+            b2, b3 = wb * HAT[jb, i + 2], wb * HAT[jb, i + 3]
+            x0, x1, x2, x3 = XT[i], XT[i + 1], XT[i + 2], XT[i + 3]
+            for k in range(L):
+                v0, v1, v2, v3 = x0[k], x1[k], x2[k], x3[k]
+                ua[k] += a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
+                ub[k] += b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3
+        for i in range(N4, N):
+            a0 = HAT[j, i]
+            b0 = wb * HAT[jb, i]
+            x0 = XT[i]
+            for k in range(L):
+                ua[k] += a0 * x0[k]
+                ub[k] += b0 * x0[k]
+    # Xᵀ += V U: four of U's rows per pass over two members' rows, added straight into XT.
     if weight_gain != 1.0:
         for j in range(D):
             u = UT[j]
