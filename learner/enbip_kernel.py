@@ -38,36 +38,49 @@ def gaussian_basis_row(
     the constant ``exp(-2κ)``; the normalisation removes the common factor. All values are ≤ 1,
     so nothing overflows; values below 1e-250 (relative to the largest) are flushed to 0.
     """
+    _basis_row(phase, B, kappa, math.exp(-2.0 * kappa), out)
+
+
+@njit(cache=True, nogil=True)
+def _basis_row(
+    phase: float, B: int, kappa: float, g: float, out: np.ndarray
+) -> None:  # pragma: no cover
+    """:func:`gaussian_basis_row` given ``g = exp(-2κ)`` (a step computes it once).
+
+    The two neighbour chains, up and down from b₀, are walked in the same loop (each is a chain
+    of dependent multiplications; side by side they overlap) and summed as they go.
+    """
     u = phase * (B - 1)
     b0 = min(max(int(u + 0.5), 0), B - 1)  # nearest centre (u >= 0)
     delta = u - b0
-    g = math.exp(-2.0 * kappa)
     r_up = math.exp(-kappa * (1.0 - 2.0 * delta))
+    r_dn = g / r_up if r_up > _TINY else math.exp(-kappa * (1.0 + 2.0 * delta))  # exp(-κ(1+2δ))
     out[b0] = 1.0
-    v = 1.0
-    r = r_up
-    for b in range(b0 + 1, B):
-        v *= r
-        r *= g
-        if v < _TINY:  # flush: subnormal arithmetic is ~100x slower
-            v = 0.0
-            r = 0.0
-        out[b] = v
-    v = 1.0
-    r = g / r_up if r_up > _TINY else math.exp(-kappa * (1.0 + 2.0 * delta))  # exp(-κ(1 + 2δ))
-    for b in range(b0 - 1, -1, -1):
-        v *= r
-        r *= g
-        if v < _TINY:
-            v = 0.0
-            r = 0.0
-        out[b] = v
-    total = 0.0
+    n_up = B - 1 - b0
+    v_up = 1.0
+    v_dn = 1.0
+    t_up = 0.0
+    t_dn = 0.0
+    for k in range(1, max(n_up, b0) + 1):
+        if k <= n_up:
+            v_up *= r_up
+            r_up *= g
+            if v_up < _TINY:  # flush: subnormal arithmetic is ~100x slower
+                v_up = 0.0
+                r_up = 0.0
+            out[b0 + k] = v_up
+            t_up += v_up
+        if k <= b0:
+            v_dn *= r_dn
+            r_dn *= g
+            if v_dn < _TINY:
+                v_dn = 0.0
+                r_dn = 0.0
+            out[b0 - k] = v_dn
+            t_dn += v_dn
+    inv = 1.0 / (1.0 + t_up + t_dn)
     for b in range(B):
-        total += out[b]
-    total = 1.0 / total
-    for b in range(B):
-        out[b] *= total
+        out[b] *= inv
 
 
 _TINY = 1e-250
@@ -145,6 +158,7 @@ def enkf_step(
     ypre = work[o : o + D]
 
     v0 = const[2 * D + 4 : 2 * D + 4 + N]
+    g = math.exp(-2.0 * kappa)  # the basis rows' neighbour ratio
     # Eq. (4): constant velocity (or pulled back toward φ̇⁰) plus process noise; phase
     # reflected at 0.
     for i in range(N):
@@ -157,7 +171,7 @@ def enkf_step(
         XT[i, 0] = abs(p)
     # Eq. (7): HX[i] = Σ_b Φ_b(min(φ_i, 1)) w_i,b.
     for i in range(N):
-        gaussian_basis_row(min(XT[i, 0], 1.0), B, kappa, pb)
+        _basis_row(min(XT[i, 0], 1.0), B, kappa, g, pb)
         row = XT[i]
         for d in range(D):
             h[d] = 0.0
@@ -299,7 +313,7 @@ def enkf_step(
     phd = xbar[1]
     ahead = phd if math.isnan(lookahead) else lookahead
     # Eq. (13): y_pre = Ψ(φ̄ + Δφ)ᵀ w̄.
-    gaussian_basis_row(min(max(ph + ahead, 0.0), 1.0), B, kappa, pb)
+    _basis_row(min(max(ph + ahead, 0.0), 1.0), B, kappa, g, pb)
     for d in range(D):
         ypre[d] = 0.0
     for b in range(B):
