@@ -48,10 +48,11 @@ def test_fast_step_equals_reference_for_every_strategy(
     assert fast.covariance().shape == (182, 182)
 
 
-@pytest.mark.parametrize(("n_dims", "n_demos"), [(5, 21), (7, 20)])
+@pytest.mark.parametrize(("n_dims", "n_demos"), [(5, 21), (7, 20), (7, 23)])
 @pytest.mark.parametrize("update", ["stochastic", "deterministic"])
 def test_fast_step_equals_reference_for_odd_sizes(n_dims: int, n_demos: int, update: str) -> None:
-    # The compiled update takes four dimensions and two members per pass, and the rest apart.
+    # The compiled update's products take two dimensions and four members per pass (U = HAᵀXᵀ)
+    # and four dimensions and two members (Xᵀ += VU), and the rest apart.
     task = SyntheticTask.create(np.random.default_rng(11), n_dims=n_dims)
     model = EnBIP.fit(task.demos(np.random.default_rng(12), n_demos, 80, 120), n_basis=9)
     y, _ = task.demo(np.random.default_rng(13), 100)
