@@ -96,6 +96,36 @@ def work_size(N: int, D: int, B: int) -> int:
     return 3 * N * D + D * D + D * L + B + 2 * D
 
 
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _pair_add4(
+    ra: np.ndarray,
+    rb: np.ndarray,
+    a: tuple[float, float, float, float],
+    b: tuple[float, float, float, float],
+    x0: np.ndarray,
+    x1: np.ndarray,
+    x2: np.ndarray,
+    x3: np.ndarray,
+) -> None:  # pragma: no cover
+    """``ra += Σ_m a_m x_m`` and ``rb += Σ_m b_m x_m`` over four rows x_m, read once for both."""
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    for k in range(ra.shape[0]):
+        v0, v1, v2, v3 = x0[k], x1[k], x2[k], x3[k]
+        ra[k] += a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
+        rb[k] += b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
+def _pair_add1(
+    ra: np.ndarray, rb: np.ndarray, a: float, b: float, x: np.ndarray
+) -> None:  # pragma: no cover
+    """``ra += a x`` and ``rb += b x``."""
+    for k in range(ra.shape[0]):
+        ra[k] += a * x[k]
+        rb[k] += b * x[k]
+
+
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def enkf_step(
     XT: np.ndarray,
@@ -254,27 +284,17 @@ def enkf_step(
         ua = UT[j]
         ub = UT[jb]
         for i in range(0, N4, 4):
-            a0, a1, a2, a3 = HAT[j, i], HAT[j, i + 1], HAT[j, i + 2], HAT[j, i + 3]
-            b0, b1 = wb * HAT[jb, i], wb * HAT[jb, i + 1]
-            b2, b3 = wb * HAT[jb, i + 2], wb * HAT[jb, i + 3]
-            x0, x1, x2, x3 = XT[i], XT[i + 1], XT[i + 2], XT[i + 3]
-            for k in range(L):
-                v0, v1, v2, v3 = x0[k], x1[k], x2[k], x3[k]
-                ua[k] += a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
-                ub[k] += b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3
+            a = (HAT[j, i], HAT[j, i + 1], HAT[j, i + 2], HAT[j, i + 3])
+            b = (wb * HAT[jb, i], wb * HAT[jb, i + 1], wb * HAT[jb, i + 2], wb * HAT[jb, i + 3])
+            _pair_add4(ua, ub, a, b, XT[i], XT[i + 1], XT[i + 2], XT[i + 3])
         for i in range(N4, N):
-            a0 = HAT[j, i]
-            b0 = wb * HAT[jb, i]
-            x0 = XT[i]
-            for k in range(L):
-                ua[k] += a0 * x0[k]
-                ub[k] += b0 * x0[k]
-    # Xᵀ += V U: four of U's rows per pass over two members' rows, added straight into XT.
+            _pair_add1(ua, ub, HAT[j, i], wb * HAT[jb, i], XT[i])
     if weight_gain != 1.0:
         for j in range(D):
             u = UT[j]
             for k in range(2, L):
                 u[k] *= weight_gain
+    # Xᵀ += V U: four of U's rows per pass over two members' rows, added straight into XT.
     D4 = D - D % 4
     for i in range(0, N, 2):  # two members per pass: each row of U is read once for both
         ib = min(i + 1, N - 1)  # an odd ensemble's last member is paired with itself ...
@@ -282,21 +302,11 @@ def enkf_step(
         ra = XT[i]
         rb = XT[ib]
         for j in range(0, D4, 4):
-            a0, a1, a2, a3 = VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i]
-            b0, b1 = wb * VT[j, ib], wb * VT[j + 1, ib]
-            b2, b3 = wb * VT[j + 2, ib], wb * VT[j + 3, ib]
-            u0, u1, u2, u3 = UT[j], UT[j + 1], UT[j + 2], UT[j + 3]
-            for k in range(L):
-                x0, x1, x2, x3 = u0[k], u1[k], u2[k], u3[k]
-                ra[k] += a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3
-                rb[k] += b0 * x0 + b1 * x1 + b2 * x2 + b3 * x3
+            a = (VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i])
+            b = (wb * VT[j, ib], wb * VT[j + 1, ib], wb * VT[j + 2, ib], wb * VT[j + 3, ib])
+            _pair_add4(ra, rb, a, b, UT[j], UT[j + 1], UT[j + 2], UT[j + 3])
         for j in range(D4, D):
-            a0 = VT[j, i]
-            b0 = wb * VT[j, ib]
-            u0 = UT[j]
-            for k in range(L):
-                ra[k] += a0 * u0[k]
-                rb[k] += b0 * u0[k]
+            _pair_add1(ra, rb, VT[j, i], wb * VT[j, ib], UT[j])
     for i in range(N):
         XT[i, 0] = abs(XT[i, 0])
     # Eq. (12): the ensemble mean x̄ (into UT's first row, now free), in member order.
