@@ -284,9 +284,9 @@ def enkf_step(
         ua = UT[j]
         ub = UT[jb]
         for i in range(0, N4, 4):
-            a = (HAT[j, i], HAT[j, i + 1], HAT[j, i + 2], HAT[j, i + 3])
-            b = (wb * HAT[jb, i], wb * HAT[jb, i + 1], wb * HAT[jb, i + 2], wb * HAT[jb, i + 3])
-            _pair_add4(ua, ub, a, b, XT[i], XT[i + 1], XT[i + 2], XT[i + 3])
+            ca = (HAT[j, i], HAT[j, i + 1], HAT[j, i + 2], HAT[j, i + 3])
+            cb = (wb * HAT[jb, i], wb * HAT[jb, i + 1], wb * HAT[jb, i + 2], wb * HAT[jb, i + 3])
+            _pair_add4(ua, ub, ca, cb, XT[i], XT[i + 1], XT[i + 2], XT[i + 3])
         for i in range(N4, N):
             _pair_add1(ua, ub, HAT[j, i], wb * HAT[jb, i], XT[i])
     if weight_gain != 1.0:
@@ -302,9 +302,9 @@ def enkf_step(
         ra = XT[i]
         rb = XT[ib]
         for j in range(0, D4, 4):
-            a = (VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i])
-            b = (wb * VT[j, ib], wb * VT[j + 1, ib], wb * VT[j + 2, ib], wb * VT[j + 3, ib])
-            _pair_add4(ra, rb, a, b, UT[j], UT[j + 1], UT[j + 2], UT[j + 3])
+            ca = (VT[j, i], VT[j + 1, i], VT[j + 2, i], VT[j + 3, i])
+            cb = (wb * VT[j, ib], wb * VT[j + 1, ib], wb * VT[j + 2, ib], wb * VT[j + 3, ib])
+            _pair_add4(ra, rb, ca, cb, UT[j], UT[j + 1], UT[j + 2], UT[j + 3])
         for j in range(D4, D):
             _pair_add1(ra, rb, VT[j, i], wb * VT[j, ib], UT[j])
     for i in range(N):
