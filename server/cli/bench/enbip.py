@@ -163,7 +163,9 @@ def accuracy(args: argparse.Namespace) -> dict[str, Any]:
 
 def _loo_bound(paths: list[Path]) -> dict[str, Any]:
     """The floor under the leave-one-out phase error (`phase_bound`): an oracle that knows each
-    segment's and pause's duration as it begins, on the scripted demos among `paths`."""
+    segment's and pause's duration as it begins, on the scripted demos among `paths`; and the
+    oracles that learn a segment's duration only halfway through it (`reveal50`) or once it
+    has ended (`reveal100`), a pause's once it has ended."""
     from server.cli.bench.phase_bound import oracle_phase_bound
     from server.pipelines.demos import PERSON_LIKE_OPERATOR
     from server.sessions import SessionSource, read_info
@@ -175,11 +177,16 @@ def _loo_bound(paths: list[Path]) -> dict[str, Any]:
         if scripted and info.operator != PERSON_LIKE_OPERATOR and info.seed is not None:
             seeds.append(int(info.seed))
     bound = oracle_phase_bound(seeds)
-    return {
+    result: dict[str, Any] = {
         "loo_oracle_demos": bound.demos,
         "loo_oracle_phase_mae": bound.mae,
         "loo_oracle_phase_mae_by_decile": list(bound.mae_by_decile),
     }
+    for name, reveal in (("reveal50", 0.5), ("reveal100", 1.0)):
+        later = oracle_phase_bound(seeds, reveal=reveal)
+        result[f"loo_oracle_{name}_phase_mae"] = later.mae
+        result[f"loo_oracle_{name}_phase_mae_by_decile"] = list(later.mae_by_decile)
+    return result
 
 
 def _recorded_demos(data_root: Path) -> tuple[list[np.ndarray], list[Path]]:
