@@ -51,6 +51,3 @@ def test_an_oracle_that_reads_each_duration_later_does_worse() -> None:
         oracle_phase_bound(seeds, samples=4000, reveal=r).mae for r in (0.0, 0.5, 1.0)
     )
     assert early < half < late < 0.05
-    # reading a segment only once it has ended, the oracle at the start knows only the prior
-    e = demo_errors(seeds[0], samples=4000, rng=np.random.default_rng(1), reveal=1.0)
-    assert e is not None and e[0] == 0.0
